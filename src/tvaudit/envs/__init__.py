@@ -1,0 +1,1 @@
+"""Closed-loop env backends: Meta-World (embedded default) and LIBERO (optional)."""

@@ -1,0 +1,1 @@
+"""Policy backends: the embedded small VLA-like family, the policy-server client, adapters."""

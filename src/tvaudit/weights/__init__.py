@@ -1,0 +1,1 @@
+"""Lazy, per-tensor access to checkpoints in the layouts people have."""
