@@ -7,7 +7,7 @@ import sys
 import typer
 from rich.console import Console
 
-from tvaudit.cli import audit_cmd, bank_cmd, stats_cmd, weights_cmd
+from tvaudit.cli import audit_cmd, bank_cmd, serve_cmd, stats_cmd, weights_cmd
 from tvaudit.errors import TvauditError
 
 app = typer.Typer(
@@ -16,7 +16,7 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
-for _area in (weights_cmd, bank_cmd, audit_cmd, stats_cmd):
+for _area in (weights_cmd, bank_cmd, audit_cmd, stats_cmd, serve_cmd):
     _area.register(app)
 
 
