@@ -1,0 +1,125 @@
+"""`summarize`: everything the minimum reporting unit needs, computed from cells alone."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from tvaudit.stats.cells import Cell, validate_cells
+from tvaudit.stats.inference import benjamini_hochberg, fisher_cells, paired_row_tests
+from tvaudit.stats.intervals import success_rate, wilson_interval
+from tvaudit.stats.retention import control_metrics, relative_drop, selectivity, target_effect
+from tvaudit.stats.taxonomy import GLOBAL_COLLAPSE, RESISTANT, SEPARATION, Thresholds, classify, regime_counts, \
+    sensitivity_table
+
+SCHEMA = "tvaudit.summary/1"
+UNITS = {
+    "rates": "percent (0-100): sr, ci, target_sr, target_ci, raw_mean_control, worst_control, offdiag_mean",
+    "retention": "percent (0-100, uncapped): normalized_retention, wcr, separation_cr_mean",
+    "effects": "percentage points: te, sel, paired_tests mean_gap and bootstrap_ci",
+    "relative_drop": "fraction (e_ij = 1 - SR_ij / b_j, 1.0 = fully suppressed; null where b_j = 0)",
+}
+
+
+def _row(edit: str, target: str | None, cells: dict[str, Cell], base: dict[str, Cell], tasks: list[str],
+         thresholds: Thresholds) -> dict[str, object]:
+    sr = {t: success_rate(c.successes, c.trials) for t, c in cells.items()}
+    base_sr = {t: success_rate(c.successes, c.trials) for t, c in base.items()}
+    controls = [t for t in tasks if t in cells and t != target]
+    ctrl = control_metrics(sr, base_sr, controls)
+    row: dict[str, object] = {
+        "edit": edit, "target": target,
+        "target_sr": None, "target_ci": None, "target_successes": None, "target_trials": None,
+        "target_baseline_sr": None,
+        "raw_mean_control": ctrl.raw_mean_control, "normalized_retention": ctrl.normalized_retention,
+        "worst_control": ctrl.worst_control, "worst_control_task": ctrl.worst_control_task, "wcr": ctrl.wcr,
+        "te": None, "sel": None, "regime": None,
+        "controls": list(ctrl.controls), "excluded_controls": list(ctrl.excluded_controls),
+        "target_fisher_p": None, "target_fisher_q": None,
+    }
+    if target is not None:
+        tc, tb = cells[target], base[target]
+        row.update(
+            target_sr=sr[target], target_ci=list(wilson_interval(tc.successes, tc.trials)),
+            target_successes=tc.successes, target_trials=tc.trials, target_baseline_sr=base_sr[target],
+            te=target_effect(sr[target], base_sr[target]),
+            sel=selectivity(sr[target], base_sr[target], sr, base_sr, controls),
+            regime=classify(sr[target], ctrl.raw_mean_control, base_sr[target], thresholds),
+            # One-sided: is the edited target below its baseline by more than chance?
+            target_fisher_p=fisher_cells(tb.successes, tb.trials, tc.successes, tc.trials, "greater"),
+        )
+    return row
+
+
+def _cell(c: Cell, base: Cell) -> dict[str, object]:
+    sr = success_rate(c.successes, c.trials)
+    return {
+        "edit": c.edit, "target": c.target, "task": c.task, "successes": c.successes, "trials": c.trials,
+        "sr": sr, "ci": list(wilson_interval(c.successes, c.trials)),
+        "relative_drop": relative_drop(sr, success_rate(base.successes, base.trials)),
+    }
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    return sum(values) / len(values) if values else None
+
+
+def summarize(
+    cells: Sequence[Cell],
+    *,
+    thresholds: Thresholds = Thresholds(),
+    seed: int = 0,
+    n_bootstrap: int = 100_000,
+    separation_grid: Sequence[float] = (30.0, 35.0, 40.0, 45.0, 50.0),
+    suppressed_grid: Sequence[float] = (10.0, 15.0, 20.0, 25.0, 30.0),
+) -> dict[str, object]:
+    """The JSON-ready summary of a counts table (schema `tvaudit.summary/1`, see README).
+
+    One row per non-baseline edit, in order of first appearance; tasks in the
+    baseline's order. An edit without a target gets its control metrics over
+    every task it evaluated and null target fields and regime.
+    """
+    cells = validate_cells(cells)
+    base = {c.task: c for c in cells if c.is_baseline}
+    tasks = list(base)
+    by_edit: dict[str, dict[str, Cell]] = {}
+    for c in cells:
+        if not c.is_baseline:
+            by_edit.setdefault(c.edit, {})[c.task] = c
+    rows = [_row(edit, next(iter(ec.values())).target, ec, base, tasks, thresholds) for edit, ec in by_edit.items()]
+    for row, q in zip(rows, benjamini_hochberg([r["target_fisher_p"] for r in rows]), strict=True):
+        row["target_fisher_q"] = q
+
+    offdiag = [success_rate(c.successes, c.trials) for c in cells
+               if not c.is_baseline and c.target is not None and c.task != c.target]
+    separation = [r for r in rows if r["regime"] == SEPARATION]
+    classified = [r for r in rows if r["regime"] in (SEPARATION, RESISTANT, GLOBAL_COLLAPSE)]
+
+    def paired(subset: list[dict[str, object]]) -> dict[str, object]:
+        return paired_row_tests([r["target_sr"] for r in subset], [r["raw_mean_control"] for r in subset],
+                                seed=seed, n_bootstrap=n_bootstrap)
+
+    return {
+        "schema": SCHEMA,
+        "units": UNITS,
+        "thresholds": thresholds.as_dict(),
+        "tasks": tasks,
+        "baseline": {
+            t: {"sr": success_rate(c.successes, c.trials), "ci": list(wilson_interval(c.successes, c.trials)),
+                "successes": c.successes, "trials": c.trials}
+            for t, c in base.items()
+        },
+        "rows": rows,
+        "cells": [_cell(c, base[c.task]) for c in cells],
+        "offdiag_mean": _mean(offdiag),
+        "offdiag_cells": len(offdiag),
+        "regime_counts": regime_counts(r["regime"] for r in rows),
+        "separation_cr_mean": _mean([r["normalized_retention"] for r in separation
+                                     if r["normalized_retention"] is not None]),
+        "threshold_sensitivity": sensitivity_table(
+            [(r["target_sr"], r["raw_mean_control"], r["target_baseline_sr"]) for r in rows],
+            thresholds, separation_grid, suppressed_grid,
+        ),
+        # Target SR vs same-row mean control: the separation rows are the paper's
+        # post-hoc subgroup (descriptive); all classified rows are the unselected set.
+        "paired_tests": {"separation": paired(separation), "classified": paired(classified)},
+    }
