@@ -1,0 +1,143 @@
+"""A Policy that lives behind a `tvaudit serve` policy server.
+
+RemotePolicy is used exactly like a local policy by the rollout engine
+(predict / reset / chunk_size), plus apply_edit(spec) -> handle with revert()
+and clear_edit(), which edit the served policy's weights in place. It keeps
+one keep-alive HTTP connection and can be pickled (to Ray workers): the
+connection is reopened on first use.
+"""
+
+from __future__ import annotations
+
+import http.client
+import socket
+import threading
+from collections.abc import Mapping, Sequence
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from tvaudit.errors import TvauditError
+from tvaudit.policies.base import Policy
+from tvaudit.policies.protocol import CONTENT_TYPE, PROTOCOL_VERSION, ObsSpec, check_version, decode, encode, obs_spec_from_wire
+
+# a reused keep-alive connection that the server closed shows up as one of these
+_STALE = (http.client.RemoteDisconnected, BrokenPipeError, ConnectionResetError)
+
+
+class RemoteEdit:
+    """Handle of an edit applied on the server; revert() clears it there."""
+
+    def __init__(self, policy: RemotePolicy, edit_id: str):
+        self.policy = policy
+        self.edit_id = edit_id
+
+    def revert(self) -> None:
+        if self.policy.edit_id != self.edit_id:
+            raise TvauditError(f"edit {self.edit_id} is no longer the active edit on {self.policy.url}")
+        self.policy.clear_edit()
+
+
+class RemotePolicy(Policy):
+    def __init__(self, url: str, timeout: float = 120.0):
+        parts = urlsplit(url if "://" in url else f"http://{url}")
+        if parts.scheme != "http" or not parts.hostname:
+            raise TvauditError(f"policy server url {url!r} must look like http://HOST:PORT")
+        self.url = f"http://{parts.hostname}:{parts.port or 80}"
+        self._host, self._port = parts.hostname, parts.port or 80
+        self.timeout = float(timeout)
+        self._conn: http.client.HTTPConnection | None = None
+        self._lock = threading.Lock()
+        info = self.health()
+        self.name = info["policy"]
+        self.chunk_size = int(info["chunk_size"])
+        self.action_dim = info["action_dim"]
+        self.obs_spec: ObsSpec | None = None if info["obs_spec"] is None else obs_spec_from_wire(info["obs_spec"])
+        self.metadata = info["metadata"]
+        # adopt the server's current edit, so that a reconnecting client sees what is applied
+        self.edit_id: str | None = None if info["edit"] is None else info["edit"]["edit_id"]
+
+    # --- Policy ---
+
+    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> np.ndarray:
+        return self._call("/infer", {"obs": obs, "instructions": list(instructions), "edit_id": self.edit_id})
+
+    def reset(self) -> None:
+        self._call("/reset", {})
+
+    # --- edits ---
+
+    def apply_edit(self, spec: Any) -> RemoteEdit:
+        """Apply `spec` (a tvaudit.vectors EditSpec or its dict) in place on the server."""
+        wire = spec.model_dump(mode="json") if hasattr(spec, "model_dump") else dict(spec)
+        self.edit_id = self._call("/apply_edit", {"spec": wire})
+        return RemoteEdit(self, self.edit_id)
+
+    def clear_edit(self) -> bool:
+        """Revert the server's edit (if any); True iff one was reverted."""
+        reverted = self._call("/clear_edit", {})
+        self.edit_id = None
+        return reverted
+
+    def health(self) -> dict:
+        return self._request("GET", "/health", None)
+
+    # --- transport ---
+
+    def _call(self, path: str, payload: Mapping[str, Any]) -> Any:
+        return self._request("POST", path, encode({"protocol": PROTOCOL_VERSION, **payload}))
+
+    def _request(self, method: str, path: str, body: bytes | None) -> Any:
+        with self._lock:
+            for attempt in (0, 1):
+                reused = self._conn is not None
+                if self._conn is None:
+                    self._conn = http.client.HTTPConnection(self._host, self._port, timeout=self.timeout)
+                try:
+                    self._conn.request(method, path, body=body, headers={"Content-Type": CONTENT_TYPE})
+                    resp = self._conn.getresponse()
+                    raw = resp.read()
+                    break
+                except _STALE as e:
+                    self._drop()
+                    if reused and attempt == 0:
+                        continue
+                    raise TvauditError(f"policy server {self.url} closed the connection during {path} ({e})") from e
+                except (TimeoutError, socket.timeout) as e:
+                    self._drop()
+                    raise TvauditError(
+                        f"policy server {self.url} did not answer {method} {path} within {self.timeout:g} s; "
+                        "raise the client timeout or check the server"
+                    ) from e
+                except OSError as e:
+                    self._drop()
+                    raise TvauditError(
+                        f"cannot reach policy server {self.url} ({e}); start one with `tvaudit serve ...`"
+                    ) from e
+        if resp.getheader("Content-Type") != CONTENT_TYPE:
+            raise TvauditError(f"{self.url}{path} answered {resp.status} with a non-tvaudit body; is it a tvaudit server?")
+        message = decode(raw)
+        check_version(message.get("protocol"), f"the server at {self.url}")
+        if not message.get("ok"):
+            raise TvauditError(f"policy server {self.url}{path}: {message.get('error')}")
+        return message.get("result")
+
+    def _drop(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def close(self) -> None:
+        with self._lock:
+            self._drop()
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_conn"] = None
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
