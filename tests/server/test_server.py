@@ -151,3 +151,17 @@ def test_unreachable_server_and_pickled_client():
         url = s.url
     with pytest.raises(TvauditError, match="cannot reach policy server"):
         RemotePolicy(url, timeout=2)
+
+
+def test_the_edit_applier_serves_local_and_remote_policies_alike(server):
+    from tvaudit.policies.client import apply_edit
+
+    remote = RemotePolicy(server.url, timeout=5)
+    obs = make_obs(3)
+    before = remote.predict(obs, INSTR)
+    handle = apply_edit(remote.weights(), {"key": "bias", "delta": -0.25})
+    assert not np.array_equal(remote.predict(obs, INSTR), before)
+    handle.revert()
+    assert remote.predict(obs, INSTR).tobytes() == before.tobytes()
+    with pytest.raises(TvauditError, match="live on the server"):
+        remote.weights()["bias"]

@@ -5,6 +5,10 @@ RemotePolicy is used exactly like a local policy by the rollout engine
 and clear_edit(), which edit the served policy's weights in place. It keeps
 one keep-alive HTTP connection and can be pickled (to Ray workers): the
 connection is reopened on first use.
+
+Its weights live on the server: weights() returns a ServedWeights handle, and
+`apply_edit(weights, spec)` below is the edit applier that works for local
+weights and served ones alike (the rollout runtime's `edit_applier`).
 """
 
 from __future__ import annotations
@@ -12,14 +16,14 @@ from __future__ import annotations
 import http.client
 import socket
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
 
 from tvaudit.errors import TvauditError
-from tvaudit.policies.base import Policy
+from tvaudit.policies.base import EditablePolicy
 from tvaudit.policies.protocol import CONTENT_TYPE, PROTOCOL_VERSION, ObsSpec, check_version, decode, encode, obs_spec_from_wire
 
 # a reused keep-alive connection that the server closed shows up as one of these
@@ -39,7 +43,37 @@ class RemoteEdit:
         self.policy.clear_edit()
 
 
-class RemotePolicy(Policy):
+class ServedWeights:
+    """Stands for the weights of a served policy; edits go to the server, tensors never travel."""
+
+    def __init__(self, policy: RemotePolicy):
+        self.policy = policy
+
+    def _refuse(self, *_: Any) -> Any:
+        raise TvauditError(
+            f"the weights of the policy served at {self.policy.url} live on the server; edit them with "
+            "tvaudit.policies.client:apply_edit (the runtime's edit_applier), not tensor by tensor"
+        )
+
+    __getitem__ = __setitem__ = __delitem__ = __len__ = _refuse
+
+    def __iter__(self) -> Iterator[str]:
+        return self._refuse()
+
+    def keys(self) -> Any:
+        return self._refuse()
+
+
+def apply_edit(weights: Any, spec: Any) -> Any:
+    """Edit applier for local and served policies: returns a handle whose revert() undoes the edit exactly."""
+    if isinstance(weights, ServedWeights):
+        return weights.policy.apply_edit(spec)
+    from tvaudit.vectors import apply_inplace
+
+    return apply_inplace(weights, spec)
+
+
+class RemotePolicy(EditablePolicy):
     def __init__(self, url: str, timeout: float = 120.0):
         parts = urlsplit(url if "://" in url else f"http://{url}")
         if parts.scheme != "http" or not parts.hostname:
@@ -67,6 +101,9 @@ class RemotePolicy(Policy):
         self._call("/reset", {})
 
     # --- edits ---
+
+    def weights(self) -> ServedWeights:  # type: ignore[override]
+        return ServedWeights(self)
 
     def apply_edit(self, spec: Any) -> RemoteEdit:
         """Apply `spec` (a tvaudit.vectors EditSpec or its dict) in place on the server."""

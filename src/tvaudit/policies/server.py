@@ -53,20 +53,15 @@ Editor = Callable[[Policy, Mapping[str, Any]], EditHandle]
 
 
 def weights_editor(policy: Policy, spec: Mapping[str, Any]) -> EditHandle:
-    """Apply a tvaudit.vectors EditSpec to the policy's live weights."""
+    """Apply a tvaudit.vectors EditSpec (paths as seen by the server) to the policy's live weights."""
     if not isinstance(policy, EditablePolicy):
         raise TvauditError(f"policy {type(policy).__name__} exposes no weights(); it cannot be edited in place")
     try:
-        from pydantic import TypeAdapter, ValidationError
-
-        from tvaudit.vectors import EditSpec, apply_inplace
+        from tvaudit.vectors import apply_inplace
+        from tvaudit.vectors.spec import parse_spec
     except ImportError as e:
         raise TvauditError(f"this tvaudit has no weights-layer edits ({e})") from e
-    try:
-        parsed = TypeAdapter(EditSpec).validate_python(dict(spec))
-    except ValidationError as e:
-        raise TvauditError(f"bad edit spec: {e}") from e
-    return apply_inplace(policy.weights(), parsed)
+    return apply_inplace(policy.weights(), parse_spec(dict(spec), where="apply_edit"))
 
 
 def edit_id(spec: Mapping[str, Any]) -> str:
