@@ -1,0 +1,174 @@
+"""Executors: where batches of episodes run (in-process, a local process pool, Ray).
+
+All three take the same batches and call on_episode(record) in the driver for
+every finished episode. Who commits:
+- local: the driver, per episode, the moment it ends (on_episode);
+- process: each worker commits its own episodes to the WAL store as they end
+  (same machine, so a killed driver loses nothing a worker finished);
+  the driver only counts them;
+- ray: workers may sit on other machines without the run directory, so they
+  return a batch's records and the driver commits them on arrival.
+Batches are the same whatever the executor, so each lockstep call sees the same
+envs and the same policy batches: a deterministic env gives identical results.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+
+from tvaudit.errors import TvauditError
+from tvaudit.rollout.runtime import RuntimeSpec
+from tvaudit.rollout.store import EpisodeRecord, ResultsStore
+from tvaudit.rollout.worker import Batch, ResidentWorker, run_batches
+
+OnEpisode = Callable[[EpisodeRecord], None]
+
+
+class Executor(ABC):
+    name: str
+    worker_commits: bool = False  # True: workers write the store themselves, the driver must not
+
+    def __init__(self, runtime: RuntimeSpec, store_path: Path):
+        self.runtime = runtime
+        self.store_path = Path(store_path)
+
+    @abstractmethod
+    def run(self, batches: Sequence[Batch], on_episode: OnEpisode) -> None:
+        """Run every batch; on_episode is called in the driver for each finished episode."""
+
+    def close(self) -> None:
+        """Release workers."""
+
+    def __enter__(self) -> Executor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LocalExecutor(Executor):
+    name = "local"
+
+    def run(self, batches: Sequence[Batch], on_episode: OnEpisode) -> None:
+        run_batches(self.runtime, batches, on_episode)
+
+
+# process pool ---------------------------------------------------------------
+_worker: ResidentWorker | None = None  # the one resident policy of a pool worker process
+_worker_store: ResultsStore | None = None
+
+
+def _init_pool_worker(runtime: RuntimeSpec, store_path: str) -> None:
+    global _worker, _worker_store
+    _worker = ResidentWorker(runtime)
+    _worker_store = ResultsStore(store_path)
+
+
+def _run_pool_batch(batch: Batch) -> list[EpisodeRecord]:
+    assert _worker is not None and _worker_store is not None
+    return _worker.run(batch, _worker_store.add_episode)
+
+
+class ProcessExecutor(Executor):
+    """A pool of spawned processes, each building its runtime once (spawn: no forked torch or simulator state)."""
+
+    name = "process"
+    worker_commits = True
+
+    def __init__(self, runtime: RuntimeSpec, store_path: Path, workers: int = 2):
+        super().__init__(runtime, store_path)
+        if workers < 1:
+            raise TvauditError(f"--workers must be >= 1 (got {workers})")
+        self.workers = workers
+        self._pool = ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_pool_worker,
+            initargs=(runtime, str(store_path)),
+        )
+
+    def run(self, batches: Sequence[Batch], on_episode: OnEpisode) -> None:
+        futures = {self._pool.submit(_run_pool_batch, b) for b in batches}
+        try:
+            while futures:
+                done, futures = wait(futures, return_when=FIRST_COMPLETED)
+                for f in done:
+                    for rec in f.result():
+                        on_episode(rec)
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+# ray ------------------------------------------------------------------------
+class _RayWorker:
+    """A Ray actor around a ResidentWorker; returns records, the driver commits."""
+
+    def __init__(self, runtime: RuntimeSpec):
+        self.worker = ResidentWorker(runtime)
+
+    def run(self, batch: Batch) -> list[EpisodeRecord]:
+        return self.worker.run(batch)
+
+
+class RayExecutor(Executor):
+    """Ray actors, one resident policy each; joins a running cluster if ray is already initialized or address is set."""
+
+    name = "ray"
+
+    def __init__(self, runtime: RuntimeSpec, store_path: Path, workers: int | None = None, address: str | None = None):
+        super().__init__(runtime, store_path)
+        try:
+            import ray
+        except ImportError as e:
+            raise TvauditError("--executor ray needs ray: pip install 'tvaudit[ray]'") from e
+        self._ray = ray
+        if not ray.is_initialized():
+            ray.init(address=address, log_to_driver=False)
+        n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        actor = ray.remote(num_cpus=1)(_RayWorker)
+        self._actors = [actor.remote(runtime) for _ in range(n)]
+
+    def run(self, batches: Sequence[Batch], on_episode: OnEpisode) -> None:
+        ray = self._ray
+        queue = list(reversed(batches))
+        running: dict = {}
+        for a in self._actors:
+            if queue:
+                running[a.run.remote(queue.pop())] = a
+        while running:
+            done, _ = ray.wait(list(running), num_returns=1)
+            ref = done[0]
+            actor = running.pop(ref)
+            records = ray.get(ref)
+            if queue:
+                running[actor.run.remote(queue.pop())] = actor
+            for rec in records:
+                on_episode(rec)
+
+    def close(self) -> None:
+        for a in self._actors:
+            self._ray.kill(a)
+        self._actors = []
+
+
+EXECUTORS = ("local", "process", "ray")
+
+
+def make_executor(kind: str, runtime: RuntimeSpec, store_path: Path, workers: int | None = None,
+                  address: str | None = None) -> Executor:
+    if kind == "local":
+        return LocalExecutor(runtime, store_path)
+    if kind == "process":
+        return ProcessExecutor(runtime, store_path, workers or 2)
+    if kind == "ray":
+        return RayExecutor(runtime, store_path, workers, address)
+    raise TvauditError(f"unknown executor {kind!r}; choose one of {', '.join(EXECUTORS)}")

@@ -1,0 +1,56 @@
+"""What a rollout worker holds: an env backend, a suite and one resident editable policy.
+
+Workers are built from a RuntimeSpec (an importable factory plus JSON-able
+arguments), never from pickled weights or envs: a process-pool or Ray worker
+builds its runtime once and then receives only edit specs.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from tvaudit.envs.base import EnvBackend, Suite
+from tvaudit.errors import TvauditError
+from tvaudit.policies.base import EditablePolicy
+
+DEFAULT_EDIT_APPLIER = "tvaudit.vectors:apply_inplace"
+
+
+@dataclass
+class Runtime:
+    backend: EnvBackend
+    suite: Suite
+    policy: EditablePolicy
+    identity: str  # content identity of the resident (unedited) policy, e.g. the sha256 of theta_goal
+
+
+def resolve(ref: str) -> Callable[..., Any]:
+    """'package.module:attribute' -> the attribute."""
+    module, sep, attr = ref.partition(":")
+    if not sep:
+        raise TvauditError(f"{ref!r} is not an importable reference; write it as 'package.module:function'")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as e:
+        raise TvauditError(f"cannot import {ref!r} ({e})") from e
+
+
+@dataclass(frozen=True)
+class RuntimeSpec:
+    """factory(**kwargs) -> Runtime; edit_applier(weights, spec) -> a revertible in-place edit."""
+
+    factory: str
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    edit_applier: str = DEFAULT_EDIT_APPLIER
+
+    def build(self) -> Runtime:
+        runtime = resolve(self.factory)(**self.kwargs)
+        if not isinstance(runtime, Runtime):
+            raise TvauditError(f"runtime factory {self.factory!r} returned {type(runtime).__name__}, expected a Runtime")
+        return runtime
+
+    def applier(self) -> Callable[[Any, Any], Any]:
+        return resolve(self.edit_applier)

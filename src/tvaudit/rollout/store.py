@@ -1,0 +1,222 @@
+"""The results store: one SQLite file (WAL mode) per run.
+
+One row per finished episode, keyed by (condition_id, skill, init_index, seed)
+and inserted with INSERT OR IGNORE, so a rerun or a resume never duplicates an
+episode. Every episode is its own transaction, committed the moment the episode
+ends: a killed run loses at most the episodes that were still running, and the
+file is always consistent. WAL plus a busy timeout lets several processes (the
+process-pool workers, or two audits) write one store at once.
+
+Durability: synchronous=NORMAL survives a killed process (the WAL is replayed on
+the next open); only an OS crash can lose the last commits, never corrupt them.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from tvaudit.errors import TvauditError
+
+SCHEMA_VERSION = 1
+BUSY_TIMEOUT_MS = 60_000
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (
+    key TEXT PRIMARY KEY,
+    value TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS conditions (
+    condition_id TEXT PRIMARY KEY,
+    label TEXT NOT NULL,
+    target TEXT,
+    spec TEXT NOT NULL,
+    inputs TEXT NOT NULL,
+    created REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS episodes (
+    condition_id TEXT NOT NULL,
+    skill TEXT NOT NULL,
+    init_index INTEGER NOT NULL,
+    seed INTEGER NOT NULL,
+    success INTEGER NOT NULL,
+    steps INTEGER NOT NULL,
+    wall_s REAL NOT NULL,
+    error TEXT,
+    attempt INTEGER NOT NULL,
+    max_steps INTEGER NOT NULL,
+    created REAL NOT NULL,
+    UNIQUE (condition_id, skill, init_index, seed)
+);
+CREATE TABLE IF NOT EXISTS file_hashes (
+    path TEXT PRIMARY KEY,
+    size INTEGER NOT NULL,
+    mtime_ns INTEGER NOT NULL,
+    sha256 TEXT NOT NULL
+);
+"""
+
+_EPISODE_COLUMNS = (
+    "condition_id", "skill", "init_index", "seed", "success", "steps", "wall_s", "error", "attempt", "max_steps", "created"
+)
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One finished episode as stored (success is False for an errored episode)."""
+
+    condition_id: str
+    skill: str
+    init_index: int
+    seed: int
+    success: bool
+    steps: int
+    wall_s: float
+    error: str | None
+    attempt: int
+    max_steps: int
+
+    @property
+    def key(self) -> tuple[str, str, int, int]:
+        return (self.condition_id, self.skill, self.init_index, self.seed)
+
+
+@dataclass(frozen=True)
+class ConditionRow:
+    condition_id: str
+    label: str
+    target: str | None
+    spec: str  # canonical JSON of the edit spec ("null" for the no-edit baseline)
+    inputs: dict[str, str]  # input path -> sha256
+
+
+class ResultsStore:
+    """A handle on one store file; cheap to open, safe to open from many processes."""
+
+    def __init__(self, path: str | Path, create: bool = True):
+        self.path = Path(path)
+        if not self.path.exists() and not create:
+            raise TvauditError(f"{self.path}: no results store here (expected a run directory made by `tvaudit audit`)")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_MS / 1000, isolation_level=None)
+            self._db.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._check_and_init()
+        except sqlite3.DatabaseError as e:
+            self._close_quietly()
+            raise TvauditError(
+                f"{self.path}: the results store is corrupt or not a tvaudit store ({e}); "
+                "move it away and rerun, or point --run-dir at a fresh directory"
+            ) from e
+
+    def _close_quietly(self) -> None:
+        try:
+            self._db.close()
+        except Exception:  # noqa: BLE001 - nothing more to report about a broken handle
+            pass
+
+    def _check_and_init(self) -> None:
+        row = self._db.execute("PRAGMA quick_check").fetchone()
+        if row is None or row[0] != "ok":
+            raise sqlite3.DatabaseError(f"integrity check failed: {row[0] if row else 'no answer'}")
+        with self._write():
+            for stmt in filter(str.strip, _SCHEMA.split(";")):
+                self._db.execute(stmt)
+            self._db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        version = self.get_meta("schema_version")
+        if version != SCHEMA_VERSION:
+            raise sqlite3.DatabaseError(f"schema version {version}, this tvaudit reads {SCHEMA_VERSION}")
+        cols = [r[1] for r in self._db.execute("PRAGMA table_info(episodes)")]
+        if tuple(cols) != _EPISODE_COLUMNS:
+            raise sqlite3.DatabaseError(f"episodes table has columns {cols}")
+
+    def _write(self):
+        """A write transaction that takes the write lock up front (no deadlock between readers upgrading)."""
+        db = self._db
+
+        class _Tx:
+            def __enter__(self):
+                db.execute("BEGIN IMMEDIATE")
+
+            def __exit__(self, exc_type, exc, tb):
+                db.execute("ROLLBACK" if exc_type else "COMMIT")
+                return False
+
+        return _Tx()
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> ResultsStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # run metadata ---------------------------------------------------------
+    def set_meta(self, key: str, value) -> None:
+        with self._write():
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, json.dumps(value, sort_keys=True)))
+
+    def get_meta(self, key: str, default=None):
+        row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return default if row is None else json.loads(row[0])
+
+    # conditions -----------------------------------------------------------
+    def add_condition(self, row: ConditionRow) -> None:
+        with self._write():
+            self._db.execute(
+                "INSERT OR IGNORE INTO conditions VALUES (?, ?, ?, ?, ?, ?)",
+                (row.condition_id, row.label, row.target, row.spec, json.dumps(row.inputs, sort_keys=True), time.time()),
+            )
+
+    def conditions(self) -> dict[str, ConditionRow]:
+        rows = self._db.execute("SELECT condition_id, label, target, spec, inputs FROM conditions").fetchall()
+        return {r[0]: ConditionRow(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in rows}
+
+    # episodes -------------------------------------------------------------
+    def add_episode(self, rec: EpisodeRecord) -> bool:
+        """Commit one episode; False if that key was already stored (the stored row wins)."""
+        with self._write():
+            cur = self._db.execute(
+                f"INSERT OR IGNORE INTO episodes ({', '.join(_EPISODE_COLUMNS)}) VALUES ({', '.join('?' * len(_EPISODE_COLUMNS))})",
+                (rec.condition_id, rec.skill, rec.init_index, rec.seed, int(rec.success), rec.steps, rec.wall_s,
+                 rec.error, rec.attempt, rec.max_steps, time.time()),
+            )
+        return cur.rowcount == 1
+
+    def done_keys(self, condition_id: str | None = None) -> set[tuple[str, str, int, int]]:
+        sql = "SELECT condition_id, skill, init_index, seed FROM episodes"
+        rows = self._db.execute(sql + " WHERE condition_id = ?", (condition_id,)) if condition_id else self._db.execute(sql)
+        return {tuple(r) for r in rows}  # type: ignore[misc]
+
+    def episodes(self, condition_ids: Iterable[str] | None = None) -> list[EpisodeRecord]:
+        sql = f"SELECT {', '.join(_EPISODE_COLUMNS[:-1])} FROM episodes"
+        if condition_ids is None:
+            rows = self._db.execute(sql + " ORDER BY condition_id, skill, init_index, seed").fetchall()
+        else:
+            ids = list(condition_ids)
+            rows = self._db.execute(
+                sql + f" WHERE condition_id IN ({', '.join('?' * len(ids))}) ORDER BY condition_id, skill, init_index, seed", ids
+            ).fetchall() if ids else []
+        return [EpisodeRecord(r[0], r[1], r[2], r[3], bool(r[4]), r[5], r[6], r[7], r[8], r[9]) for r in rows]
+
+    def count(self) -> int:
+        return self._db.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
+
+    # file-hash cache ------------------------------------------------------
+    def cached_hash(self, path: str, size: int, mtime_ns: int) -> str | None:
+        row = self._db.execute(
+            "SELECT sha256 FROM file_hashes WHERE path = ? AND size = ? AND mtime_ns = ?", (path, size, mtime_ns)
+        ).fetchone()
+        return None if row is None else row[0]
+
+    def remember_hash(self, path: str, size: int, mtime_ns: int, sha256: str) -> None:
+        with self._write():
+            self._db.execute("INSERT OR REPLACE INTO file_hashes VALUES (?, ?, ?, ?)", (path, size, mtime_ns, sha256))
