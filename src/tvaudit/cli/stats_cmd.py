@@ -1,7 +1,104 @@
-"""CLI commands of this area (filled in by its owner)."""
+"""`tvaudit summarize`: statistics and the minimum reporting unit from a counts table."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
+from rich.console import Console
+from rich.table import Table
+
+from tvaudit.errors import TvauditError
+from tvaudit.report import tables, write_report
+from tvaudit.stats import Thresholds, read_cells, summarize, write_cells
+
+_REGIME_STYLE = {"separation": "green", "resistant": "blue", "global collapse": "red", "non-diagnostic": "dim"}
+
+
+def _rich(table: tables.Table, title: str, regime_column: int | None = None) -> Table:
+    header, body = table
+    out = Table(title=title, title_justify="left")
+    for name in header:
+        out.add_column(name, justify="left" if name in ("Edit", "Target", "Regime", "Edit \\ task") else "right")
+    for line in body:
+        line = [cell.replace("**", "") for cell in line]
+        if regime_column is not None and line[regime_column] in _REGIME_STYLE:
+            style = _REGIME_STYLE[line[regime_column]]
+            line[regime_column] = f"[{style}]{line[regime_column]}[/]"
+        out.add_row(*line)
+    return out
+
+
+def print_summary(summary: dict, console: Console) -> None:
+    """The minimum reporting unit, the matrix and the aggregates, as rich tables."""
+    unit = tables.unit_table(summary["rows"])
+    console.print(_rich(unit, "Minimum reporting unit", regime_column=len(unit[0]) - 1))
+    console.print(_rich(tables.matrix_table(summary), "Target x control matrix (x/n)"))
+    for label, value in tables.aggregates(summary):
+        console.print(f"[bold]{label}:[/] {value}", highlight=False)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file in the same folder, so a crash never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def summarize_cmd(
+    cells_csv: Annotated[Path, typer.Argument(help="Counts table: edit,target,task,successes,trials.")],
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the summary JSON here.")] = None,
+    suppressed: Annotated[float, typer.Option(help="Target suppressed iff its SR <= this (percent).")] = 20.0,
+    separation: Annotated[float, typer.Option(help="Separation iff suppressed and raw mean control >= this.")] = 40.0,
+    floor: Annotated[float, typer.Option(help="Rows whose target baseline is below this are non-diagnostic.")] = 50.0,
+    markdown: Annotated[Optional[Path], typer.Option(help="Write the minimum reporting unit as markdown.")] = None,
+    report_dir: Annotated[Optional[Path], typer.Option(
+        help="Also write a full report (cells.csv, summary.json, figures, index.html) into this folder.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the row bootstrap.")] = 0,
+    n_bootstrap: Annotated[int, typer.Option(help="Row-bootstrap resamples.")] = 100_000,
+    force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
+) -> None:
+    """Compute intervals, retention, selectivity, regimes and paired tests from a counts table."""
+    outputs = [p for p in (json_out, markdown) if p is not None]
+    if report_dir is not None:
+        outputs += [report_dir / "cells.csv", report_dir / "summary.json"]
+    for p in outputs:
+        if p.exists() and not force:
+            raise TvauditError(f"{p} exists; pass --force to overwrite it")
+    if n_bootstrap < 1:
+        raise TvauditError(f"--n-bootstrap must be >= 1, got {n_bootstrap}")
+    cells = read_cells(cells_csv)
+    summary = summarize(cells, thresholds=Thresholds(suppressed, separation, floor), seed=seed,
+                        n_bootstrap=n_bootstrap)
+    summary["source"] = {"cells_csv": cells_csv.name, "sha256": _sha256(cells_csv)}
+    console = Console()
+    print_summary(summary, console)
+    text = json.dumps(summary, indent=2) + "\n"
+    if json_out is not None:
+        write_text_atomic(json_out, text)
+    if markdown is not None:
+        write_text_atomic(markdown, tables.reporting_unit_markdown(summary))
+    if report_dir is not None:
+        write_cells(cells, report_dir / "cells.csv", force=force)
+        write_text_atomic(report_dir / "summary.json", text)
+        console.print(f"report: {write_report(report_dir)}")
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the main app."""
+    app.command("summarize")(summarize_cmd)

@@ -1,1 +1,7 @@
-"""report."""
+"""Reports of a run directory: the minimum reporting unit (markdown), figures, index.html.
+
+Reads cells and summaries only (never weights or envs)."""
+
+from tvaudit.report.writer import write_report
+
+__all__ = ["write_report"]

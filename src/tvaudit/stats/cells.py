@@ -41,7 +41,7 @@ def _where(cell: Cell, index: int) -> str:
     return cell.where or f"cell #{index + 1}"
 
 
-def validate_cells(cells: Sequence[Cell]) -> list[Cell]:
+def validate_cells(cells: Sequence[Cell], source: str = "the counts table") -> list[Cell]:
     """Check a counts table as a whole; raise TvauditError naming the offending cell.
 
     Checks: counts are integers with trials >= 1 and 0 <= successes <= trials;
@@ -51,7 +51,7 @@ def validate_cells(cells: Sequence[Cell]) -> list[Cell]:
     """
     cells = list(cells)
     if not cells:
-        raise TvauditError("the counts table has no cells; it needs at least the baseline row")
+        raise TvauditError(f"{source} has no cells; it needs at least the baseline row")
     seen: dict[tuple[str, str], str] = {}
     targets: dict[str, tuple[str | None, str]] = {}
     for k, c in enumerate(cells):
@@ -83,7 +83,7 @@ def validate_cells(cells: Sequence[Cell]) -> list[Cell]:
         targets.setdefault(c.edit, (c.target, at))
     baseline_tasks = {c.task for c in cells if c.is_baseline}
     if not baseline_tasks:
-        raise TvauditError(f"the counts table has no `{BASELINE}` row; add the no-edit cells (edit={BASELINE})")
+        raise TvauditError(f"{source} has no `{BASELINE}` row; add the no-edit cells (edit={BASELINE})")
     for k, c in enumerate(cells):
         if c.task not in baseline_tasks:
             raise TvauditError(
@@ -138,7 +138,7 @@ def read_cells(path: str | os.PathLike[str]) -> list[Cell]:
                     where=at,
                 )
             )
-    return validate_cells(cells)
+    return validate_cells(cells, str(path))
 
 
 def write_cells(cells: Iterable[Cell], path: str | os.PathLike[str], *, force: bool = False) -> Path:

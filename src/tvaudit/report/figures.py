@@ -1,0 +1,231 @@
+"""Report figures (matplotlib, Agg canvas, no pyplot state). Each builder takes plain
+summary data and returns a Figure, or None when its data is absent."""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Rectangle
+
+from tvaudit.report.tables import REGIME_LABELS, Summary, heldout_rows, matrix_cells
+
+TARGET_OUTLINE = "#c8553d"  # terracotta, as in the paper's matrix figure
+# Regimes are coded by colour AND marker shape, so the strip survives grey-scale printing.
+REGIME_STYLE: dict[str, dict[str, Any]] = {
+    "separation": {"marker": "o", "color": "#2a9d8f"},
+    "resistant": {"marker": "s", "color": "#457b9d"},
+    "global_collapse": {"marker": "^", "color": "#d62828"},
+    "non_diagnostic": {"marker": "x", "color": "#8d8d8d"},
+}
+SR_CMAP = "YlGnBu"
+
+
+def _new_figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=110)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def to_png(fig: Figure) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    return buf.getvalue()
+
+
+def _regime_legend(ax, regimes: Sequence[str]) -> None:
+    handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME_LABELS[r],
+                      **REGIME_STYLE[r]) for r in regimes]
+    if handles:
+        ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
+
+
+def _annotate(ax, values: np.ndarray) -> None:
+    for (i, j), v in np.ndenumerate(values):
+        if not math.isnan(v):
+            ax.text(j, i, f"{v:.0f}", ha="center", va="center", fontsize=8, color="white" if v > 60 else "black")
+
+
+def heatmap_data(summary: Summary) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
+    """(edits, tasks, edit x task SR matrix, baseline SR row); NaN where not evaluated."""
+    labels, tasks, grid = matrix_cells(summary)
+    values = np.array([[np.nan if c is None else c["sr"] for c in line] for line in grid], dtype=float)
+    return labels[1:], tasks, values[1:], values[0]
+
+
+def matrix_heatmap(summary: Summary) -> Figure | None:
+    """SR matrix (row = edit, column = evaluated skill) under its baseline row; target
+    cells outlined; a regime strip on the right coded by colour and shape."""
+    edits, tasks, values, base = heatmap_data(summary)
+    if not edits:
+        return None
+    rows = summary["rows"]
+    fig = _new_figure(1.6 + 0.62 * len(tasks) + 1.8, 1.4 + 0.42 * (len(edits) + 1))
+    grid = fig.add_gridspec(2, 2, height_ratios=[1, len(edits)], width_ratios=[len(tasks), 0.6],
+                            hspace=0.08, wspace=0.04)
+    ax_base = fig.add_subplot(grid[0, 0])
+    ax = fig.add_subplot(grid[1, 0], sharex=ax_base)
+    ax_strip = fig.add_subplot(grid[1, 1], sharey=ax)
+    image_kw = {"cmap": SR_CMAP, "vmin": 0.0, "vmax": 100.0, "aspect": "auto"}
+    ax_base.imshow(base[None, :], **image_kw)
+    _annotate(ax_base, base[None, :])
+    ax_base.set_yticks([0], ["baseline"])
+    ax_base.tick_params(labelbottom=False, bottom=False)
+    image = ax.imshow(values, **image_kw)
+    _annotate(ax, values)
+    ax.set_xticks(range(len(tasks)), tasks, rotation=45, ha="right")
+    ax.set_yticks(range(len(edits)), edits)
+    ax.set_xlabel("evaluated skill")
+    for i, r in enumerate(rows):
+        if r.get("target") in tasks:
+            j = tasks.index(r["target"])
+            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2.5))
+    for i, r in enumerate(rows):
+        style = REGIME_STYLE.get(r.get("regime"))
+        if style:
+            ax_strip.plot([0], [i], linestyle="none", markersize=11, markeredgewidth=2.5, **style)
+    ax_strip.set_xlim(-0.6, 0.6)
+    ax_strip.set_xticks([0], ["regime"])
+    ax_strip.tick_params(left=False, labelleft=False)
+    for side in ("top", "right", "left"):
+        ax_strip.spines[side].set_visible(False)
+    _regime_legend(ax_strip, [k for k in REGIME_STYLE if any(r.get("regime") == k for r in rows)])
+    fig.colorbar(image, ax=[ax_base, ax], location="left", pad=0.12, fraction=0.03, label="SR %")
+    ax_base.set_title("Target x control SR % (target cells outlined; no-edit baseline on top)", fontsize=10)
+    return fig
+
+
+def target_control_scatter(summary: Summary) -> Figure | None:
+    """Target SR vs raw mean control SR per row, with the taxonomy's threshold lines."""
+    rows = [r for r in summary["rows"] if r.get("target_sr") is not None and r.get("raw_mean_control") is not None]
+    if not rows:
+        return None
+    t = summary["thresholds"]
+    fig = _new_figure(5.8, 4.6)
+    ax = fig.add_subplot()
+    ax.axvline(t["suppressed"], color="0.4", linestyle="--", linewidth=1)
+    ax.axhline(t["separation"], color="0.4", linestyle="--", linewidth=1)
+    for r in rows:
+        style = REGIME_STYLE.get(r.get("regime"), {"marker": ".", "color": "black"})
+        ax.plot(r["target_sr"], r["raw_mean_control"], linestyle="none", markersize=9, markeredgewidth=2, **style)
+        ax.annotate(r.get("target") or r["edit"], (r["target_sr"], r["raw_mean_control"]), xytext=(5, 4),
+                    textcoords="offset points", fontsize=8)
+    ax.set_xlim(-5, 105)
+    ax.set_ylim(-5, 105)
+    ax.set_xlabel("target SR % (lower = stronger suppression)")
+    ax.set_ylabel("raw mean control SR % (higher = better retention)")
+    ax.set_title(f"Target vs controls (suppressed <= {t['suppressed']:g}, separation >= {t['separation']:g})",
+                 fontsize=10)
+    _regime_legend(ax, [k for k in REGIME_STYLE if any(r.get("regime") == k for r in rows)])
+    return fig
+
+
+def _sweep_points(sweep: Mapping[str, Sequence[Mapping[str, Any]]], target: str) -> list[Mapping[str, Any]]:
+    return sorted(sweep[target], key=lambda p: p["alpha"])
+
+
+def alpha_frontier(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
+                   alpha_star: Mapping[str, float] | None) -> Figure | None:
+    """Per target, target SR vs mean control SR across alpha; alpha* as a diamond."""
+    if not sweep:
+        return None
+    alpha_star = alpha_star or {}
+    fig = _new_figure(6.2, 4.6)
+    ax = fig.add_subplot()
+    plotted = False
+    for k, target in enumerate(sweep):
+        points = [p for p in _sweep_points(sweep, target) if p.get("mean_control_sr") is not None]
+        if not points:
+            continue
+        plotted = True
+        color = f"C{k % 10}"
+        xs = [p["target_sr"] for p in points]
+        ys = [p["mean_control_sr"] for p in points]
+        ax.plot(xs, ys, marker="o", markersize=4, color=color, label=target)
+        for p in points:
+            ax.annotate(f"{p['alpha']:g}", (p["target_sr"], p["mean_control_sr"]), xytext=(3, 3),
+                        textcoords="offset points", fontsize=7, color=color)
+        star = next((p for p in points if target in alpha_star and math.isclose(p["alpha"], alpha_star[target])), None)
+        if star is not None:
+            ax.plot(star["target_sr"], star["mean_control_sr"], marker="D", markersize=11, color=color,
+                    markeredgecolor="black", linestyle="none")
+    if not plotted:
+        return None
+    ax.plot([], [], marker="D", color="0.5", markeredgecolor="black", linestyle="none", label="alpha*")
+    ax.set_xlim(-5, 105)
+    ax.set_ylim(-5, 105)
+    ax.set_xlabel("target SR % (lower = stronger suppression)")
+    ax.set_ylabel("mean control SR % (higher = better retention)")
+    ax.set_title("alpha frontier (labels: alpha; diamond: selected alpha*)", fontsize=10)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
+    return fig
+
+
+def heldout_bars(summary: Summary) -> Figure | None:
+    """Held-out normalized control retention per row (bars) with its worst control (diamonds)."""
+    rows = [r for r in heldout_rows(summary) if r.get("normalized_retention") is not None]
+    if not rows:
+        return None
+    alpha_star = summary.get("alpha_star") or {}
+    labels = [r.get("target") or r["edit"] for r in rows]
+    labels = [f"{lab}\n(alpha* {alpha_star[lab]:g})" if lab in alpha_star else lab for lab in labels]
+    x = np.arange(len(rows))
+    fig = _new_figure(1.5 + 0.9 * len(rows), 4.2)
+    ax = fig.add_subplot()
+    cr = [r["normalized_retention"] for r in rows]
+    ax.bar(x, cr, color="#2a9d8f", width=0.6, label="normalized control retention CR %")
+    for xi, v in zip(x, cr, strict=True):
+        ax.text(xi, v + 2, f"{v:.0f}", ha="center", fontsize=8)
+    worst = [r.get("worst_control") for r in rows]
+    ax.plot([xi for xi, w in zip(x, worst, strict=True) if w is not None], [w for w in worst if w is not None],
+            marker="D", color="#d62828", markeredgecolor="black", linestyle="none", markersize=8,
+            label="worst single control SR %")
+    ax.set_xticks(x, labels, fontsize=8)
+    ax.set_ylim(0, 110)
+    ax.set_ylabel("percent")
+    ax.set_title("Held-out control retention", fontsize=10)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
+    return fig
+
+
+def dose_response(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
+                  alpha_star: Mapping[str, float] | None) -> Figure | None:
+    """Target SR vs alpha with its Wilson band, and mean control SR where measured; one panel per target."""
+    if not sweep:
+        return None
+    alpha_star = alpha_star or {}
+    targets = list(sweep)
+    ncols = min(5, len(targets))
+    nrows = math.ceil(len(targets) / ncols)
+    fig = _new_figure(2.6 * ncols + 0.8, 2.3 * nrows + 0.6)
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharey=True)
+    for ax, target in zip(axes.flat, targets):
+        points = _sweep_points(sweep, target)
+        alphas = [p["alpha"] for p in points]
+        ax.plot(alphas, [p["target_sr"] for p in points], marker="o", markersize=3, color="#d62828", label="target")
+        with_ci = [p for p in points if p.get("target_ci") is not None]
+        if with_ci:
+            ax.fill_between([p["alpha"] for p in with_ci], [p["target_ci"][0] for p in with_ci],
+                            [p["target_ci"][1] for p in with_ci], color="#d62828", alpha=0.18, linewidth=0)
+        ctrl = [p for p in points if p.get("mean_control_sr") is not None]
+        if ctrl:
+            ax.plot([p["alpha"] for p in ctrl], [p["mean_control_sr"] for p in ctrl], marker="s", markersize=3,
+                    color="#457b9d", linestyle="--", label="mean control")
+        if target in alpha_star:
+            ax.axvline(alpha_star[target], color="0.3", linestyle=":", linewidth=1)
+        ax.set_title(target, fontsize=9)
+        ax.set_ylim(-5, 105)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(targets):]:
+        ax.set_visible(False)
+    axes[0][0].set_ylabel("SR %")
+    axes[0][0].legend(fontsize=7, frameon=False)
+    fig.supxlabel("alpha", fontsize=9)
+    fig.suptitle("Dose-response: target SR with Wilson 95% band; dotted line = alpha*", fontsize=10)
+    return fig

@@ -1,0 +1,164 @@
+"""The minimum reporting unit as plain tables (header, rows of strings), rendered to
+markdown here and to rich / HTML by their callers, so every view shows the same numbers."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+Summary = Mapping[str, Any]
+Table = tuple[list[str], list[list[str]]]
+
+REGIME_LABELS = {
+    "separation": "separation",
+    "resistant": "resistant",
+    "global_collapse": "global collapse",
+    "non_diagnostic": "non-diagnostic",
+    None: "—",
+}
+
+
+def pct(x: float | None, digits: int = 1) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def signed(x: float | None, digits: int = 1) -> str:
+    return "—" if x is None else f"{x:+.{digits}f}"
+
+
+def ci(interval: Sequence[float] | None) -> str:
+    return "—" if interval is None else f"[{interval[0]:.1f}, {interval[1]:.1f}]"
+
+
+def unit_table(rows: Sequence[Mapping[str, Any]], alpha_star: Mapping[str, float] | None = None) -> Table:
+    """One line per edit: target x/n with its Wilson CI, control retention, selectivity, regime."""
+    header = ["Edit", "Target", "Target x/n", "Target SR % [95% CI]", "Raw mean ctrl %", "CR %",
+              "Worst ctrl % (task)", "WCR %", "TE pp", "Sel pp", "Regime"]
+    if alpha_star:
+        header.insert(2, "alpha*")
+    body = []
+    for r in rows:
+        worst = "—" if r.get("worst_control") is None else f"{r['worst_control']:.1f} ({r['worst_control_task']})"
+        target_xn = "—" if r.get("target_successes") is None else f"{r['target_successes']}/{r['target_trials']}"
+        target_sr = "—" if r.get("target_sr") is None else f"{r['target_sr']:.1f} {ci(r.get('target_ci'))}"
+        line = [r["edit"], r.get("target") or "—", target_xn, target_sr, pct(r.get("raw_mean_control")),
+                pct(r.get("normalized_retention")), worst, pct(r.get("wcr")), pct(r.get("te")),
+                signed(r.get("sel")), REGIME_LABELS.get(r.get("regime"), str(r.get("regime")))]
+        if alpha_star:
+            a = alpha_star.get(r.get("target") or "")
+            line.insert(2, "—" if a is None else f"{a:g}")
+        body.append(line)
+    return header, body
+
+
+def matrix_cells(summary: Summary) -> tuple[list[str], list[str], list[list[dict[str, Any] | None]]]:
+    """(row labels, tasks, grid) with the baseline as row 0 and one row per edit; a grid
+    entry is that cell's summary dict or None where the edit did not evaluate the task."""
+    tasks = list(summary["tasks"])
+    edits = [r["edit"] for r in summary["rows"]]
+    index = {(c["edit"], c["task"]): c for c in summary["cells"]}
+    labels = ["baseline", *edits]
+    grid = [[index.get((e, t)) for t in tasks] for e in labels]
+    return labels, tasks, grid
+
+
+def matrix_table(summary: Summary) -> Table:
+    """Every cell as x/n (SR%); the target cell of each row in bold."""
+    labels, tasks, grid = matrix_cells(summary)
+    targets = {r["edit"]: r.get("target") for r in summary["rows"]}
+    body = []
+    for label, line in zip(labels, grid, strict=True):
+        out = [label]
+        for task, c in zip(tasks, line, strict=True):
+            if c is None:
+                out.append("—")
+                continue
+            text = f"{c['successes']}/{c['trials']} ({c['sr']:.0f}%)"
+            out.append(f"**{text}**" if targets.get(label) == task else text)
+        body.append(out)
+    return ["Edit \\ task", *tasks], body
+
+
+def sensitivity_table(summary: Summary) -> Table:
+    header = ["Varied", "Suppressed <=", "Separation >=", "Separation", "Resistant", "Global collapse",
+              "Non-diagnostic"]
+    body = [[e["varied"], f"{e['suppressed']:g}", f"{e['separation']:g}",
+             *(str(e["counts"][k]) for k in ("separation", "resistant", "global_collapse", "non_diagnostic"))]
+            for e in summary.get("threshold_sensitivity", [])]
+    return header, body
+
+
+def paired_table(summary: Summary) -> Table:
+    header = ["Rows", "n", "Mean target %", "Mean control %", "Gap pp [bootstrap 95% CI]", "d_z",
+              "Cliff's delta", "paired t p", "Wilcoxon p (one-sided)"]
+    body = []
+    for name, t in summary.get("paired_tests", {}).items():
+        gap = "—" if t["mean_gap"] is None else f"{t['mean_gap']:.1f} {ci(t['bootstrap_ci'])}"
+        body.append([name, str(t["n"]), pct(t["mean_target"]), pct(t["mean_control"]), gap, pct(t["d_z"], 2),
+                     pct(t["cliffs_delta"], 2), _p(t["t_p"]), _p(t["wilcoxon_p"])])
+    return header, body
+
+
+def _p(p: float | None) -> str:
+    return "—" if p is None else f"{p:.2g}"
+
+
+def aggregates(summary: Summary) -> list[tuple[str, str]]:
+    """(label, value) lines under the tables: the honest aggregate and the regime tally."""
+    counts = summary["regime_counts"]
+    t = summary["thresholds"]
+    return [
+        ("Off-diagonal mean SR (all rows)", f"{pct(summary['offdiag_mean'])}% over {summary['offdiag_cells']} cells"),
+        ("Separation-row CR mean", f"{pct(summary['separation_cr_mean'])}%"),
+        ("Regimes", ", ".join(f"{REGIME_LABELS[k]} {v}" for k, v in counts.items())),
+        ("Thresholds", f"suppressed <= {t['suppressed']:g}%, separation needs raw mean control >= "
+                       f"{t['separation']:g}%, diagnostic floor {t['floor']:g}% baseline"),
+    ]
+
+
+def markdown_table(table: Table) -> str:
+    header, body = table
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in line) + " |" for line in body]
+    return "\n".join(lines)
+
+
+def heldout_rows(summary: Summary) -> list[Mapping[str, Any]]:
+    """The held-out validation rows: `heldout` is a summary (with `rows`) or a list of rows."""
+    heldout = summary.get("heldout")
+    if not heldout:
+        return []
+    return list(heldout["rows"] if isinstance(heldout, Mapping) else heldout)
+
+
+def reporting_unit_markdown(summary: Summary) -> str:
+    """The paper's minimum reporting unit for every edit, plus the matrix and the tests."""
+    alpha_star = summary.get("alpha_star") or None
+    parts = [
+        "# Minimum reporting unit",
+        "",
+        "Rates in percent with Wilson 95% intervals; CR = mean of SR_ij / b_j over controls, WCR = worst such "
+        "ratio; TE and Sel in percentage points. Resistant rows do not enter a locality average.",
+        "",
+        markdown_table(unit_table(summary["rows"])),
+        "",
+        *(f"- **{label}:** {value}" for label, value in aggregates(summary)),
+        "",
+        "## Target x control matrix (x/n, target cell in bold)",
+        "",
+        markdown_table(matrix_table(summary)),
+    ]
+    excluded = [(r["edit"], r["excluded_controls"]) for r in summary["rows"] if r.get("excluded_controls")]
+    if excluded:
+        parts += ["", "Controls left out of CR/WCR (zero baseline): "
+                  + "; ".join(f"{e}: {', '.join(x)}" for e, x in excluded)]
+    held = heldout_rows(summary)
+    if held:
+        parts += ["", "## Held-out validation", "", markdown_table(unit_table(held, alpha_star))]
+    parts += ["", "## Threshold sensitivity (regime counts)", "", markdown_table(sensitivity_table(summary)),
+              "", "## Paired row tests (target SR vs same-row mean control)", "",
+              markdown_table(paired_table(summary))]
+    if summary.get("run"):
+        parts += ["", "## Run", ""]
+        parts += [f"- **{k}:** `{v}`" for k, v in summary["run"].items()]
+    return "\n".join(parts) + "\n"
