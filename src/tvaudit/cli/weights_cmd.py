@@ -1,7 +1,152 @@
-"""CLI commands of this area (filled in by its owner)."""
+"""`tvaudit vector`, `tvaudit edit`, `tvaudit geometry`, `tvaudit reversibility`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
+from rich.console import Console
+from rich.table import Table
+
+from tvaudit.errors import TvauditError
+
+_console = Console()
+
+Out = Annotated[Path, typer.Option("-o", "--out", help="Output .safetensors (a .manifest.json is written next to it).")]
+Force = Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")]
+
+
+def vector_cmd(
+    expert: Annotated[Path, typer.Argument(help="Expert checkpoint, PEFT adapter dir or MergeVLA expert dir.")],
+    base: Annotated[Path, typer.Argument(help="theta_base: the experts' shared initialization.")],
+    out: Out,
+    force: Force = False,
+) -> None:
+    """Write the task vector tau = EXPERT - BASE (float32)."""
+    from tvaudit.vectors.taskvector import write_task_vector
+
+    path = write_task_vector(expert, base, out, force=force)
+    _console.print(f"wrote {path}", highlight=False)
+
+
+edit_app = typer.Typer(
+    help="Edit a checkpoint with task vectors: `tvaudit edit --spec EDIT.yaml -o OUT` runs any operator; "
+    "`tvaudit edit negate ...` is the short form of negation.",
+    invoke_without_command=True,
+    no_args_is_help=False,
+)
+
+
+@edit_app.callback()
+def edit_spec_cmd(
+    ctx: typer.Context,
+    spec: Annotated[Optional[Path], typer.Option("--spec", help="Edit spec YAML (any operator).")] = None,
+    out: Annotated[Optional[Path], typer.Option("-o", "--out", help="Output .safetensors.")] = None,
+    force: Force = False,
+) -> None:
+    """Run the edit described by --spec (every operator: negate, sequential_negate, add, compose, ties, dare,
+    project, random)."""
+    if ctx.invoked_subcommand is not None:
+        if spec is not None:
+            raise TvauditError("give either --spec or a subcommand (e.g. `edit negate`), not both")
+        return
+    if spec is None or out is None:
+        raise TvauditError("`tvaudit edit` needs --spec EDIT.yaml and -o OUT (or a subcommand: tvaudit edit negate --help)")
+    from tvaudit.vectors import edit_to_file, load_spec
+
+    path = edit_to_file(load_spec(spec), out, force=force)
+    _console.print(f"wrote {path}", highlight=False)
+
+
+@edit_app.command("negate")
+def negate_cmd(
+    goal: Annotated[Path, typer.Option("--goal", help="theta_goal: the checkpoint to edit.")],
+    vector: Annotated[list[Path], typer.Option("--vector", help="A task vector tau_i; repeat for multi-skill negation.")],
+    out: Out,
+    alpha: Annotated[Optional[float], typer.Option("--alpha", help="Edit strength (> 0).")] = None,
+    alpha_single: Annotated[
+        float, typer.Option("--alpha-single", help="Without --alpha: alpha = alpha_single / sqrt(#vectors).")
+    ] = 1.0,
+    components: Annotated[Optional[str], typer.Option("--components", help="Restrict to components, e.g. vlm,action_head.")] = None,
+    layers: Annotated[Optional[str], typer.Option("--layers", help="Restrict to a depth band, e.g. 0-7.")] = None,
+    rel_norm: Annotated[Optional[float], typer.Option("--rel-norm", help="Rescale the edit to this multiple of ||tau_1||.")] = None,
+    dtype: Annotated[Optional[str], typer.Option("--dtype", help="Output dtype (default: the goal's, per tensor).")] = None,
+    force: Force = False,
+) -> None:
+    """theta_goal - alpha * sum_i tau_i, written as a new checkpoint."""
+    from tvaudit.vectors import edit_to_file, parse_spec
+
+    fields = {"op": "negate", "goal": goal, "vectors": vector, "alpha": alpha, "alpha_single": alpha_single,
+              "components": components, "layers": layers, "rel_norm": rel_norm, "dtype": dtype}
+    spec = parse_spec({k: v for k, v in fields.items() if v is not None}, where="tvaudit edit negate")
+    path = edit_to_file(spec, out, force=force)
+    _console.print(f"wrote {path} (alpha={spec.effective_alpha:g})", highlight=False)
+
+
+def geometry_cmd(
+    vectors: Annotated[list[Path], typer.Argument(help="Task vectors tau_1 ... tau_N.")],
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the geometry as JSON.")] = None,
+    png: Annotated[Optional[Path], typer.Option("--png", help="Write a cosine heatmap.")] = None,
+    per_component: Annotated[bool, typer.Option("--per-component", help="Also per component.")] = False,
+) -> None:
+    """Norms, per-component energy shares and the N x N cosine matrix, in one pass over the vectors."""
+    from tvaudit.vectors import cosine_matrix
+    from tvaudit.weights import open_checkpoint
+
+    for p in (json_out, png):
+        if p is not None and not p.parent.is_dir():
+            raise TvauditError(f"{p.parent}: output directory does not exist")
+    geo = cosine_matrix([open_checkpoint(v) for v in vectors], per_component=per_component)
+    table = Table(title="cosine (all weights)", title_justify="left")
+    table.add_column("vector")
+    table.add_column("||tau||", justify="right")
+    for name in geo.names:
+        table.add_column(name, justify="right")
+    for name, norm, row in zip(geo.names, geo.norms, geo.cosine):
+        table.add_row(name, f"{norm:.4g}", *("-" if c is None else f"{c:.3f}" for c in row))
+    _console.print(table)
+    if geo.off_diagonal_mean() is not None:
+        _console.print(f"off-diagonal mean cosine: {geo.off_diagonal_mean():.4f}", highlight=False)
+    for comp, v in (geo.per_component or {}).items():
+        shares = ", ".join("-" if s is None else f"{s:.3f}" for s in v["energy_share"])
+        _console.print(f"{comp}: energy share {shares}", highlight=False)
+    if json_out is not None:
+        geo.write_json(json_out)
+        _console.print(f"wrote {json_out}", highlight=False)
+    if png is not None:
+        geo.plot(png)
+        _console.print(f"wrote {png}", highlight=False)
+
+
+def reversibility_cmd(
+    theta: Annotated[Path, typer.Option("--theta", help="The checkpoint to edit and restore (theta_goal).")],
+    vector: Annotated[Path, typer.Option("--vector", help="The task vector tau.")],
+    alpha: Annotated[float, typer.Option("--alpha", help="Edit strength (> 0).")] = 1.0,
+    dtypes: Annotated[str, typer.Option("--dtypes", help="Precisions to test.")] = "float32,bfloat16",
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the figures as JSON.")] = None,
+) -> None:
+    """((theta - alpha tau) + alpha tau) vs theta: max abs difference and fraction of changed weights."""
+    from tvaudit.vectors import reversibility
+    from tvaudit.weights import open_checkpoint
+
+    res = reversibility(open_checkpoint(theta), open_checkpoint(vector), alpha,
+                        tuple(d.strip() for d in dtypes.split(",") if d.strip()))
+    table = Table(title=f"round trip (alpha={alpha:g})", title_justify="left")
+    for col in ("dtype", "max |diff|", "changed", "of weights", "fraction"):
+        table.add_column(col, justify="right")
+    for d, r in res.items():
+        table.add_row(d, f"{r['max_abs_diff']:.3g}", str(r["n_changed"]), str(r["n_weights"]), f"{r['frac_changed']:.3g}")
+    _console.print(table)
+    if json_out is not None:
+        json_out.write_text(json.dumps(res, indent=2) + "\n")
+        _console.print(f"wrote {json_out}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the main app."""
+    app.command("vector")(vector_cmd)
+    app.add_typer(edit_app, name="edit")
+    app.command("geometry")(geometry_cmd)
+    app.command("reversibility")(reversibility_cmd)

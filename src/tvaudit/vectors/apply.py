@@ -1,0 +1,313 @@
+"""Execute an edit spec: streamed to a new checkpoint, or in place on resident weights.
+
+Both paths share one plan: the selected keys, a per-key reader of the spec's task
+vectors, and the operator's per-tensor delta (float32). Operators that need global
+scalars (projections: the Gram matrix; `rel_norm`: the norm of the delta and of
+tau_ref) get them from a first pass over the vectors; then the output is streamed
+one tensor at a time, so memory stays around one tensor per input.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, MutableMapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tvaudit.errors import TvauditError
+from tvaudit.vectors import registry
+from tvaudit.vectors.gram import accumulate_gram, sq_norm
+from tvaudit.vectors.restrict import select_keys
+from tvaudit.vectors.spec import EditSpec, spec_params
+from tvaudit.vectors.writer import (
+    StreamingSafetensorsWriter,
+    build_manifest,
+    check_writable,
+    file_hashes,
+    manifest_path,
+    write_json_atomic,
+)
+from tvaudit.weights.source import DictSource, TensorInfo, TensorSource
+from tvaudit.weights.validate import check_finite, check_shapes, check_subset
+
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def open_source(path: Path) -> TensorSource:
+    from tvaudit.weights.layouts import open_checkpoint
+
+    return open_checkpoint(Path(path))
+
+
+class VectorCache:
+    """Task vectors kept in memory as float32 (CPU), so an alpha sweep reads each file once.
+
+    Memory: the float32 size of every cached vector. Cached tensors are shared; the
+    operators never modify their inputs.
+    """
+
+    def __init__(self) -> None:
+        self._sources: dict[Path, _CachedSource] = {}
+
+    def source(self, path: str | Path) -> TensorSource:
+        path = Path(path)
+        if path not in self._sources:
+            self._sources[path] = _CachedSource(open_source(path))
+        return self._sources[path]
+
+    def clear(self) -> None:
+        self._sources.clear()
+
+
+class _CachedSource(TensorSource):
+    def __init__(self, inner: TensorSource):
+        self.inner, self.path = inner, inner.path
+        self._t: dict[str, torch.Tensor] = {}
+
+    def keys(self):
+        return self.inner.keys()
+
+    def info(self, key):
+        return self.inner.info(key)
+
+    def get(self, key):
+        if key not in self._t:
+            t = self.inner.get(key)
+            check_finite(t, key, str(self.path))
+            self._t[key] = t.float()
+        return self._t[key]
+
+    def files(self):
+        return self.inner.files()
+
+    def sha256(self):
+        return self.inner.sha256()
+
+    def __contains__(self, key):
+        return key in self.inner
+
+
+@dataclass
+class EditPlan:
+    """A prepared edit: what to add to each anchor tensor."""
+
+    keys: list[str]  # every anchor key, in output order
+    selected: list[str]  # keys whose delta may be non-zero
+    delta: Callable[[str], torch.Tensor | None]  # key -> float32 delta (None: unchanged)
+    scale: float = 1.0  # rel_norm rescaling applied inside `delta`
+    stats: dict = field(default_factory=dict)
+
+
+def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource], component_map) -> EditPlan:
+    """Validate the inputs against the anchor, select keys, run the first pass if needed."""
+    anchor_keys = anchor.keys()
+    for v in {id(v): v for v in vectors}.values():
+        check_subset(v, anchor, "task vector", "the checkpoint it edits")
+        check_shapes(v, anchor, "task vector", "the checkpoint it edits", keys=v.keys())
+    floating = [k for k in anchor_keys if anchor.info(k).dtype.is_floating_point]
+    selected = select_keys(floating, component_map, spec.components, spec.layer_indices)
+
+    def read(key: str) -> list[torch.Tensor | None]:
+        cache: dict[int, torch.Tensor] = {}
+        out = []
+        for v in vectors:
+            if key not in v:
+                out.append(None)
+                continue
+            if id(v) not in cache:
+                t = v.get(key)
+                check_finite(t, key, str(v.path))
+                cache[id(v)] = t.float()
+            out.append(cache[id(v)])
+        return out
+
+    op = registry.operator(spec.op)
+    gram = None
+    if op.needs_gram:
+        gram = np.zeros((len(vectors), len(vectors)))
+        for k in selected:
+            accumulate_gram(gram, read(k))
+    delta = op.build(spec, registry.Context(selected, read, gram))
+    stats: dict = {"gram": gram.tolist() if gram is not None else None}
+    scale = 1.0
+    if spec.rel_norm is not None:
+        scale = _rel_norm_scale(spec, selected, read, delta, vectors[spec.norm_ref], stats)
+    sel = set(selected)
+
+    def delta_of(key: str) -> torch.Tensor | None:
+        if key not in sel:
+            return None
+        d = delta.fn(key, read(key))
+        return d.mul_(scale) if d is not None and scale != 1.0 else d
+
+    return EditPlan(anchor_keys, selected, delta_of, scale, stats)
+
+
+def _rel_norm_scale(spec, selected, read, delta, ref: TensorSource, stats: dict) -> float:
+    """||delta|| over the selected tensors and ||tau_ref|| over all of tau_ref's tensors."""
+    delta_sq = sum(sq_norm(d) for k in selected if (d := delta.fn(k, read(k))) is not None)
+    ref_sq = 0.0
+    for k in ref.keys():
+        t = ref.get(k)
+        check_finite(t, k, str(ref.path))
+        ref_sq += sq_norm(t.float())
+    if delta_sq == 0:
+        raise TvauditError(f"{spec.op}: the edit's delta is zero on the selected tensors; rel_norm cannot rescale it")
+    stats.update(delta_norm=math.sqrt(delta_sq), ref_norm=math.sqrt(ref_sq))
+    return spec.rel_norm * math.sqrt(ref_sq) / math.sqrt(delta_sq)
+
+
+def _component_map(source: TensorSource):
+    from tvaudit.weights.components import component_map_for
+
+    return component_map_for(source)
+
+
+def _out_dtype(spec: EditSpec, anchor_dtype: torch.dtype) -> torch.dtype:
+    if spec.dtype is None or not anchor_dtype.is_floating_point:
+        return anchor_dtype
+    return _DTYPES[spec.dtype]
+
+
+def _edited(anchor_t: torch.Tensor, d: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor:
+    if d is None:
+        return anchor_t.to(dtype)
+    base = anchor_t if anchor_t.dtype == torch.float32 else anchor_t.float()
+    return base.add_(d).to(dtype)  # anchor tensors from a source are fresh copies
+
+
+def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component_map=None) -> Path:
+    """Apply `spec` to its anchor checkpoint and write OUT (+ OUT.manifest.json) atomically.
+
+    Every check (keys, shapes, components, alpha, existing output) happens before the
+    output is created; a non-finite value met while streaming aborts and removes the
+    temp file, so OUT is either complete or absent.
+    """
+    out = Path(out)
+    anchor_path = spec.anchor_path()
+    if anchor_path is None:
+        raise TvauditError(f"{spec.op}: `goal:` (the checkpoint to edit) is required to write an edited checkpoint")
+    check_writable(out, force)
+    anchor = open_source(anchor_path)
+    sources = {p: open_source(p) for p in dict.fromkeys(spec.vector_paths())}
+    vectors = [sources[p] for p in spec.vector_paths()]
+    plan = plan_edit(spec, anchor, vectors, component_map or _component_map(anchor))
+    entries = [(k, anchor.info(k).shape, _out_dtype(spec, anchor.info(k).dtype)) for k in plan.keys]
+    with StreamingSafetensorsWriter(out, entries, metadata={"tvaudit_op": spec.op}, force=force) as w:
+        for key, _shape, dtype in entries:
+            t = anchor.get(key)
+            check_finite(t, key, str(anchor.path))
+            w.write(key, _edited(t, plan.delta(key), dtype))
+    inputs = file_hashes([anchor, *sources.values()])
+    write_json_atomic(manifest_path(out), build_manifest(spec.op, inputs, _manifest_params(spec, plan)))
+    return out
+
+
+def _manifest_params(spec: EditSpec, plan: EditPlan) -> dict:
+    params = spec_params(spec)
+    params["effective_alpha"] = getattr(spec, "effective_alpha", getattr(spec, "alpha", None))
+    params["n_selected_tensors"] = len(plan.selected)
+    params["rel_norm_scale"] = plan.scale
+    params.update({k: v for k, v in plan.stats.items() if v is not None})
+    return params
+
+
+class InPlaceEdit:
+    """An edit applied to live weights; `revert()` restores them bitwise.
+
+    Keeps a copy of every touched tensor (its dtype, its device): the memory cost is the
+    size of the edited part of the model (all of it for a base-anchored edit).
+    """
+
+    def __init__(self, weights: MutableMapping[str, torch.Tensor], originals: dict[str, torch.Tensor], plan: EditPlan):
+        self.weights, self.plan = weights, plan
+        self._originals = originals
+
+    @property
+    def touched(self) -> list[str]:
+        return list(self._originals)
+
+    @property
+    def active(self) -> bool:
+        return self._originals is not None
+
+    def revert(self) -> None:
+        if self._originals is None:
+            return
+        with torch.no_grad():
+            for k, orig in self._originals.items():
+                self.weights[k].copy_(orig)
+        self._originals = None
+
+    def __enter__(self) -> InPlaceEdit:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.revert()
+
+
+def apply_inplace(
+    weights: MutableMapping[str, torch.Tensor],
+    spec: EditSpec,
+    cache: VectorCache | None = None,
+    component_map=None,
+) -> InPlaceEdit:
+    """Edit resident weights in place (tensors are written with copy_, so modules that own
+    them see the edit). The resident weights are theta_goal (spec.goal is ignored); a
+    base-anchored spec overwrites every key with theta_base + delta.
+    """
+    cache = cache or VectorCache()
+    goal_view = DictSource(weights, name="<resident weights>")
+    if spec.anchor_kind == "base":
+        anchor = cache.source(spec.base)
+        if set(anchor.keys()) != set(weights):
+            diff = sorted(set(anchor.keys()) ^ set(weights))
+            raise TvauditError(f"{spec.base}: keys differ from the resident weights ({len(diff)}; first: {diff[:5]})")
+    else:
+        anchor = _InfoView(weights)
+    vectors = [cache.source(p) for p in spec.vector_paths()]
+    plan = plan_edit(spec, anchor, vectors, component_map or _component_map(goal_view))
+    touched = plan.keys if spec.anchor_kind == "base" else plan.selected
+    originals: dict[str, torch.Tensor] = {}
+    try:
+        with torch.no_grad():
+            for key in touched:
+                w = weights[key]
+                d = plan.delta(key)
+                if d is None and spec.anchor_kind != "base":
+                    continue
+                src = anchor.get(key) if spec.anchor_kind == "base" else w.detach()
+                new = (src.float() + (d.to(w.device) if d is not None else 0.0)).to(w.dtype)
+                originals[key] = w.detach().clone()
+                w.copy_(new)
+    except BaseException:
+        InPlaceEdit(weights, originals, plan).revert()
+        raise
+    return InPlaceEdit(weights, originals, plan)
+
+
+class _InfoView(TensorSource):
+    """Shapes and dtypes of resident weights, for validation (no copies)."""
+
+    def __init__(self, weights: MutableMapping[str, torch.Tensor]):
+        self.path = Path("<resident weights>")
+        self._w = weights
+
+    def keys(self):
+        return sorted(self._w)
+
+    def info(self, key):
+        t = self._w[key]
+        return TensorInfo(tuple(t.shape), t.dtype)
+
+    def get(self, key):
+        return self._w[key].detach()
+
+    def files(self):
+        return []
+
+    def __contains__(self, key):
+        return key in self._w

@@ -1,0 +1,214 @@
+"""Streaming, atomic safetensors writer and the manifest written next to every output.
+
+The header is computed up front from (key, shape, dtype), then tensor bytes are
+written one tensor at a time, so peak memory is about one tensor whatever the
+model size. Bytes go to a temp file in the output directory, which is fsynced
+and renamed over the destination only when every tensor was written: a failed
+edit leaves no partial file behind.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tvaudit.errors import TvauditError
+from tvaudit.weights.source import _ST_DTYPES
+
+_DTYPE_CODES = {v: k for k, v in _ST_DTYPES.items()}
+
+
+def manifest_path(out: Path) -> Path:
+    """OUT.safetensors -> OUT.manifest.json (same directory)."""
+    out = Path(out)
+    return out.with_name(out.stem + ".manifest.json")
+
+
+def check_writable(out: Path, force: bool) -> None:
+    """Refuse to overwrite an existing output (or its manifest) unless force."""
+    out = Path(out)
+    for p in (out, manifest_path(out)):
+        if p.exists() and not force:
+            raise TvauditError(f"{p} already exists; pass --force (force=True) to overwrite it")
+    if out.is_dir():
+        raise TvauditError(f"{out} is a directory; give a .safetensors file path")
+    if not out.parent.is_dir():
+        raise TvauditError(f"{out.parent}: output directory does not exist; create it first")
+
+
+@dataclass(frozen=True)
+class _Entry:
+    key: str
+    shape: tuple[int, ...]
+    dtype: torch.dtype
+    start: int
+    end: int
+
+
+class StreamingSafetensorsWriter:
+    """Write tensors in a declared order into OUT atomically.
+
+    Use as a context manager: `write(key, tensor)` once per declared entry, in
+    order; on a clean exit the file is fsynced and renamed into place, on an
+    exception the temp file is removed and OUT is untouched.
+    """
+
+    def __init__(
+        self,
+        out: str | Path,
+        entries: list[tuple[str, tuple[int, ...], torch.dtype]],
+        metadata: dict[str, str] | None = None,
+        force: bool = False,
+    ):
+        self.out = Path(out)
+        check_writable(self.out, force)
+        self._entries: list[_Entry] = []
+        offset = 0
+        header: dict[str, Any] = {}
+        if metadata:
+            header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+        for key, shape, dtype in entries:
+            if dtype not in _DTYPE_CODES:
+                raise TvauditError(f"{self.out}: cannot store {key!r} with dtype {dtype} in safetensors")
+            nbytes = _numel(shape) * torch.empty((), dtype=dtype).element_size()
+            self._entries.append(_Entry(key, tuple(shape), dtype, offset, offset + nbytes))
+            header[key] = {"dtype": _DTYPE_CODES[dtype], "shape": list(shape), "data_offsets": [offset, offset + nbytes]}
+            offset += nbytes
+        raw = json.dumps(header, separators=(",", ":")).encode()
+        raw += b" " * (-len(raw) % 8)  # the safetensors library aligns the data start to 8 bytes
+        self._header = len(raw).to_bytes(8, "little") + raw
+        self._next = 0
+        self._fh = None
+        self._tmp: Path | None = None
+
+    def __enter__(self) -> StreamingSafetensorsWriter:
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.out.name}.", suffix=".tmp", dir=self.out.parent)
+        self._tmp = Path(tmp)
+        self._fh = os.fdopen(fd, "wb")
+        self._fh.write(self._header)
+        return self
+
+    def write(self, key: str, tensor: torch.Tensor) -> None:
+        if self._next >= len(self._entries):
+            raise TvauditError(f"{self.out}: tensor {key!r} was not declared in the header")
+        e = self._entries[self._next]
+        if key != e.key or tuple(tensor.shape) != e.shape or tensor.dtype != e.dtype:
+            raise TvauditError(
+                f"{self.out}: expected {e.key!r} {e.shape} {e.dtype} next, got {key!r} {tuple(tensor.shape)} {tensor.dtype}"
+            )
+        t = tensor.detach().to("cpu").contiguous()
+        if t.numel():
+            # a uint8 view exposes the raw bytes of any dtype (bf16 included) without a copy
+            self._fh.write(t.reshape(-1).view(torch.uint8).numpy().data)
+        self._next += 1
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None and self._next != len(self._entries):
+                missing = [e.key for e in self._entries[self._next :]]
+                raise TvauditError(f"{self.out}: {len(missing)} declared tensors never written (first: {missing[:3]})")
+            if exc_type is None:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+        except BaseException:
+            self._abort()
+            raise
+        if exc_type is not None:
+            self._abort()
+            return
+        self._fh.close()
+        os.replace(self._tmp, self.out)
+        _fsync_dir(self.out.parent)
+
+    def _abort(self) -> None:
+        if self._fh is not None and not self._fh.closed:
+            self._fh.close()
+        if self._tmp is not None:
+            self._tmp.unlink(missing_ok=True)
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """JSON to a temp file in the same dir, fsync, rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(obj, fh, indent=2, sort_keys=True, default=str)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def file_hashes(sources) -> dict[str, str]:
+    """sha256 of every file the given tensor sources read, keyed by path."""
+    out: dict[str, str] = {}
+    for src in sources:
+        for f in src.files():
+            if str(f) not in out:
+                h = hashlib.sha256()
+                with open(f, "rb") as fh:
+                    for block in iter(lambda: fh.read(1 << 22), b""):
+                        h.update(block)
+                out[str(f)] = h.hexdigest()
+    return out
+
+
+def build_manifest(operator: str, inputs: dict[str, str], params: dict[str, Any]) -> dict[str, Any]:
+    """What produced an output: input hashes, operator and its parameters, package versions, time."""
+    import safetensors
+
+    import tvaudit
+
+    return {
+        "operator": operator,
+        "inputs_sha256": inputs,
+        "params": params,
+        "versions": {
+            "tvaudit": getattr(tvaudit, "__version__", _dist_version("tvaudit")),
+            "torch": torch.__version__,
+            "safetensors": safetensors.__version__,
+        },
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def _dist_version(name: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _numel(shape: tuple[int, ...]) -> int:
+    n = 1
+    for s in shape:
+        n *= int(s)
+    return n
+
+
+def _fsync_dir(d: Path) -> None:
+    # make the rename itself durable (POSIX); not possible on every platform
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
