@@ -33,9 +33,14 @@ class TensorInfo:
 
 
 class TensorSource(ABC):
-    """A read-only mapping key -> tensor, loaded lazily one tensor at a time."""
+    """A read-only mapping key -> tensor, loaded lazily one tensor at a time.
+
+    `layout` names the on-disk layout ("safetensors", "sharded", "lerobot",
+    "mergevla", "peft", "pt", "memory", "tau"); it picks the built-in component map.
+    """
 
     path: Path
+    layout: str = "memory"
 
     @abstractmethod
     def keys(self) -> list[str]:
@@ -95,6 +100,8 @@ def read_safetensors_header(path: Path) -> dict:
 class SafetensorsFile(TensorSource):
     """One .safetensors file."""
 
+    layout = "safetensors"
+
     def __init__(self, path: str | Path):
         self.path = Path(path)
         if not self.path.is_file():
@@ -136,6 +143,7 @@ class ShardedSafetensors(TensorSource):
     """A Hugging Face sharded dir: model.safetensors.index.json + shards."""
 
     INDEX = "model.safetensors.index.json"
+    layout = "sharded"
 
     def __init__(self, path: str | Path, index_name: str = INDEX):
         self.path = Path(path)
@@ -145,6 +153,7 @@ class ShardedSafetensors(TensorSource):
         except (OSError, ValueError, KeyError) as e:
             raise TvauditError(f"{index_path}: not a readable sharded-checkpoint index ({e})") from e
         self._shards = {name: SafetensorsFile(self.path / name) for name in sorted(set(weight_map.values()))}
+        self._index_name = index_name
         self._where = {}
         for key, shard in weight_map.items():
             if key not in self._shards[shard]:
@@ -165,7 +174,7 @@ class ShardedSafetensors(TensorSource):
         return self._where[key].get(key)
 
     def files(self) -> list[Path]:
-        return [self.path / self.INDEX, *(s.path for s in self._shards.values())]
+        return [self.path / self._index_name, *(s.path for s in self._shards.values())]
 
     def __contains__(self, key: str) -> bool:
         return key in self._where
@@ -174,14 +183,17 @@ class ShardedSafetensors(TensorSource):
 class DictSource(TensorSource):
     """In-memory tensors behind the same interface (test fixtures, resident policies)."""
 
-    def __init__(self, tensors: dict[str, torch.Tensor], name: str = "<memory>"):
+    def __init__(self, tensors: dict[str, torch.Tensor], name: str = "<memory>", layout: str = "memory"):
         self.path = Path(name)
+        self.layout = layout
         self._t = tensors
 
     def keys(self) -> list[str]:
         return sorted(self._t)
 
     def info(self, key: str) -> TensorInfo:
+        if key not in self._t:
+            raise self._missing(key)
         t = self._t[key]
         return TensorInfo(tuple(t.shape), t.dtype)
 
