@@ -103,13 +103,21 @@ def spearman_permutation(
     y = np.asarray(y, dtype=float)
     if x.size != y.size or x.size < 3:
         raise TvauditError(f"Spearman needs two equal-length samples of >= 3 values, got {x.size} and {y.size}")
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
+        raise TvauditError("Spearman is undefined for a constant sample")
 
-    def rho(a: np.ndarray, b: np.ndarray) -> float:
-        return sps.spearmanr(a, b).statistic
+    # Shuffle y's ranks against x's fixed ranks: a one-sample "pairings" test, which scipy
+    # enumerates exactly when n! <= n_permutations; rho is then the Pearson r of the ranks.
+    rx = sps.rankdata(x)
+    rx = (rx - rx.mean()) / np.linalg.norm(rx - rx.mean())
+
+    def rho(ry: np.ndarray, axis: int = -1) -> np.ndarray:
+        ry = ry - ry.mean(axis=axis, keepdims=True)
+        return (ry * rx).sum(axis=axis) / np.linalg.norm(ry, axis=axis)
 
     res = sps.permutation_test(
-        (x, y), rho, permutation_type="pairings", n_resamples=n_permutations, alternative=alternative,
-        rng=np.random.default_rng(seed),
+        (sps.rankdata(y),), rho, permutation_type="pairings", n_resamples=n_permutations,
+        alternative=alternative, vectorized=True, rng=np.random.default_rng(seed),
     )
     return float(res.statistic), float(res.pvalue)
 
