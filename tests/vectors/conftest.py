@@ -68,6 +68,7 @@ def ckpt(tmp_path):
     goal = make_tensors(0)
     goal[INT_KEY] = torch.arange(3, dtype=torch.int64)
     base = make_tensors(1, dtype_of=lambda k, d: torch.float32)
+    base[INT_KEY] = torch.arange(3, dtype=torch.int64)
     paths = {"goal": save(tmp_path / "goal.safetensors", goal), "base": save(tmp_path / "base.safetensors", base)}
     for i in range(3):
         tau = make_tensors(10 + i, dtype_of=lambda k, d: torch.float32, scale=0.1)

@@ -16,7 +16,6 @@ from tvaudit.vectors.spec import (
     Step,
     TiesSpec,
     load_spec,
-    parse_layers,
     parse_spec,
 )
 from tvaudit.vectors.taskvector import write_task_vector
@@ -26,6 +25,6 @@ __all__ = [
     "AddSpec", "ComposeSpec", "DareSpec", "EditPlan", "EditSpec", "Geometry", "InPlaceEdit", "NegateSpec",
     "ProjectSpec", "RandomSpec", "SequentialNegateSpec", "Step", "StreamingSafetensorsWriter", "TiesSpec",
     "VectorCache", "apply_inplace", "component_norms", "cosine_matrix", "edit_to_file", "load_spec",
-    "manifest_path", "operator_names", "parse_layers", "parse_spec", "plan_edit", "reversibility",
+    "manifest_path", "operator_names", "parse_spec", "plan_edit", "reversibility",
     "write_task_vector",
 ]

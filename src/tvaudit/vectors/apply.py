@@ -31,7 +31,7 @@ from tvaudit.vectors.writer import (
     write_json_atomic,
 )
 from tvaudit.weights.source import DictSource, TensorInfo, TensorSource
-from tvaudit.weights.validate import check_finite, check_shapes, check_subset
+from tvaudit.weights.validate import check_finite, check_same_keys, check_shapes, check_subset
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -263,9 +263,8 @@ def apply_inplace(
     goal_view = DictSource(weights, name="<resident weights>")
     if spec.anchor_kind == "base":
         anchor = cache.source(spec.base)
-        if set(anchor.keys()) != set(weights):
-            diff = sorted(set(anchor.keys()) ^ set(weights))
-            raise TvauditError(f"{spec.base}: keys differ from the resident weights ({len(diff)}; first: {diff[:5]})")
+        check_same_keys(anchor, weights.keys(), "base", "the resident weights")
+        check_shapes(anchor, _InfoView(weights), "base", "the resident weights")
     else:
         anchor = _InfoView(weights)
     vectors = [cache.source(p) for p in spec.vector_paths()]

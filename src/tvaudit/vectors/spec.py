@@ -26,26 +26,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator, model_validator
 
 from tvaudit.errors import TvauditError
+from tvaudit.weights.components import parse_layers
 
 DTYPES = ("float32", "bfloat16", "float16")
-
-
-def parse_layers(text: str) -> tuple[int, ...]:
-    """'0-7' / '0-3,8,10-11' -> sorted layer indices; bad text raises TvauditError."""
-    out: set[int] = set()
-    for part in str(text).split(","):
-        part = part.strip()
-        try:
-            if "-" in part:
-                lo, hi = (int(x) for x in part.split("-", 1))
-            else:
-                lo = hi = int(part)
-        except ValueError:
-            raise TvauditError(f"layers {text!r}: {part!r} is not a layer index or range like 0-7") from None
-        if lo < 0 or hi < lo:
-            raise TvauditError(f"layers {text!r}: range {part!r} must be ascending and non-negative")
-        out.update(range(lo, hi + 1))
-    return tuple(sorted(out))
 
 
 class _EditBase(BaseModel):
@@ -88,7 +71,7 @@ class _EditBase(BaseModel):
 
     @property
     def layer_indices(self) -> tuple[int, ...] | None:
-        return None if self.layers is None else parse_layers(self.layers)
+        return None if self.layers is None else tuple(parse_layers(self.layers))
 
     @property
     def anchor_kind(self) -> str:
