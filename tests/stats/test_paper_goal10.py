@@ -97,3 +97,25 @@ def test_classified_rows_tests(summary):
     rows = summary["rows"]
     assert t["mean_target"] == pytest.approx(np.mean([r["target_sr"] for r in rows]))
     assert t["mean_control"] == pytest.approx(np.mean([r["raw_mean_control"] for r in rows]))
+
+
+def test_heldout_table():
+    """Supp. tab:heldout: each separation row at its alpha* on held-out states 20-39
+    (data/heldout_goal10_cells.csv reconstructed to match the printed per-row values)."""
+    s = summarize(read_cells(DATA.with_name("heldout_goal10_cells.csv")), seed=0, n_bootstrap=1000)
+    # target -> (raw mean control, normalized retention, worst control), percent
+    expect = {"t0": (74, 78, 35), "t2": (62, 65, 0), "t3": (47, 48, 0), "t5": (62, 65, 0), "t6": (4, 4, 0)}
+    rows = {r["target"]: r for r in s["rows"]}
+    assert set(rows) == set(expect)
+    for skill, (raw, cr, worst) in expect.items():
+        r = rows[skill]
+        assert (r["target_successes"], r["target_trials"]) == (0, 20)
+        assert round(r["raw_mean_control"]) == raw
+        assert round(r["normalized_retention"]) == cr
+        assert r["worst_control"] == worst
+    assert all(85 <= b["sr"] <= 100 for b in s["baseline"].values())
+    # \HeldoutCRnorm = 52%: the mean over the five rows
+    assert round(sum(r["normalized_retention"] for r in rows.values()) / 5) == 52
+    # at its alpha* = 1.25, t6's controls collapse (3.9% raw): the taxonomy calls it a global collapse
+    assert rows["t6"]["regime"] == "global_collapse"
+    assert s["regime_counts"] == {"separation": 4, "resistant": 0, "global_collapse": 1, "non_diagnostic": 0}

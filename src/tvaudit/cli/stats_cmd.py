@@ -26,7 +26,7 @@ def _rich(table: tables.Table, title: str, regime_column: int | None = None) -> 
     for name in header:
         out.add_column(name, justify="left" if name in ("Edit", "Target", "Regime", "Edit \\ task") else "right")
     for line in body:
-        line = [cell.replace("**", "") for cell in line]
+        line = [f"[bold]{cell[2:-2]}[/]" if cell.startswith("**") else cell for cell in line]
         if regime_column is not None and line[regime_column] in _REGIME_STYLE:
             style = _REGIME_STYLE[line[regime_column]]
             line[regime_column] = f"[{style}]{line[regime_column]}[/]"

@@ -66,9 +66,9 @@ def matrix_heatmap(summary: Summary) -> Figure | None:
     if not edits:
         return None
     rows = summary["rows"]
-    fig = _new_figure(1.6 + 0.62 * len(tasks) + 1.8, 1.4 + 0.42 * (len(edits) + 1))
-    grid = fig.add_gridspec(2, 2, height_ratios=[1, len(edits)], width_ratios=[len(tasks), 0.6],
-                            hspace=0.08, wspace=0.04)
+    fig = _new_figure(1.6 + 0.62 * len(tasks) + 1.4, 1.9 + 0.42 * (len(edits) + 1))
+    grid = fig.add_gridspec(2, 3, height_ratios=[1, len(edits)], width_ratios=[len(tasks), 0.7, 0.25],
+                            hspace=0.08, wspace=0.06)
     ax_base = fig.add_subplot(grid[0, 0])
     ax = fig.add_subplot(grid[1, 0], sharex=ax_base)
     ax_strip = fig.add_subplot(grid[1, 1], sharey=ax)
@@ -85,18 +85,26 @@ def matrix_heatmap(summary: Summary) -> Figure | None:
     for i, r in enumerate(rows):
         if r.get("target") in tasks:
             j = tasks.index(r["target"])
-            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2.5))
+            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2.5,
+                                   clip_on=False))
     for i, r in enumerate(rows):
         style = REGIME_STYLE.get(r.get("regime"))
         if style:
             ax_strip.plot([0], [i], linestyle="none", markersize=11, markeredgewidth=2.5, **style)
+        else:
+            ax_strip.text(0, i, "n/a", ha="center", va="center", fontsize=7, color="0.5")
     ax_strip.set_xlim(-0.6, 0.6)
     ax_strip.set_xticks([0], ["regime"])
     ax_strip.tick_params(left=False, labelleft=False)
     for side in ("top", "right", "left"):
         ax_strip.spines[side].set_visible(False)
-    _regime_legend(ax_strip, [k for k in REGIME_STYLE if any(r.get("regime") == k for r in rows)])
-    fig.colorbar(image, ax=[ax_base, ax], location="left", pad=0.12, fraction=0.03, label="SR %")
+    fig.colorbar(image, cax=fig.add_subplot(grid[1, 2]), label="SR %")
+    present = [k for k in REGIME_STYLE if any(r.get("regime") == k for r in rows)]
+    handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME_LABELS[k],
+                      **REGIME_STYLE[k]) for k in present]
+    handles.append(Rectangle((0, 0), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2, label="target cell"))
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=len(handles), frameon=False,
+               fontsize=8)
     ax_base.set_title("Target x control SR % (target cells outlined; no-edit baseline on top)", fontsize=10)
     return fig
 
@@ -111,11 +119,22 @@ def target_control_scatter(summary: Summary) -> Figure | None:
     ax = fig.add_subplot()
     ax.axvline(t["suppressed"], color="0.4", linestyle="--", linewidth=1)
     ax.axhline(t["separation"], color="0.4", linestyle="--", linewidth=1)
+    labels: list[tuple[float, float, list[str]]] = []  # near-coincident points share one label
     for r in rows:
+        x, y = r["target_sr"], r["raw_mean_control"]
         style = REGIME_STYLE.get(r.get("regime"), {"marker": ".", "color": "black"})
-        ax.plot(r["target_sr"], r["raw_mean_control"], linestyle="none", markersize=9, markeredgewidth=2, **style)
-        ax.annotate(r.get("target") or r["edit"], (r["target_sr"], r["raw_mean_control"]), xytext=(5, 4),
-                    textcoords="offset points", fontsize=8)
+        ax.plot(x, y, linestyle="none", markersize=9, markeredgewidth=2, **style)
+        near = next((lab for lab in labels if abs(lab[0] - x) < 3 and abs(lab[1] - y) < 3), None)
+        if near is None:
+            labels.append((x, y, [r.get("target") or r["edit"]]))
+        else:
+            near[2].append(r.get("target") or r["edit"])
+    for x, y, names in labels:
+        ax.annotate(", ".join(names), (x, y), xytext=(6, 4), textcoords="offset points", fontsize=8)
+    quadrant = {"color": "0.55", "fontsize": 8, "style": "italic"}
+    ax.text(t["suppressed"] / 2, 102, "separation", ha="center", va="top", **quadrant)
+    ax.text(t["suppressed"] / 2, t["separation"] - 2, "global\ncollapse", ha="center", va="top", **quadrant)
+    ax.text(102, 102, "resistant", ha="right", va="top", **quadrant)
     ax.set_xlim(-5, 105)
     ax.set_ylim(-5, 105)
     ax.set_xlabel("target SR % (lower = stronger suppression)")

@@ -21,7 +21,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 from tvaudit.errors import TvauditError
-from tvaudit.rollout.runtime import RuntimeSpec
+from tvaudit.rollout.runtime import Runtime, RuntimeSpec
 from tvaudit.rollout.store import EpisodeRecord, ResultsStore
 from tvaudit.rollout.worker import Batch, ResidentWorker, run_batches
 
@@ -53,8 +53,12 @@ class Executor(ABC):
 class LocalExecutor(Executor):
     name = "local"
 
+    def __init__(self, runtime: RuntimeSpec, store_path: Path, resident: Runtime | None = None):
+        super().__init__(runtime, store_path)
+        self.resident = resident  # the driver's own runtime, reused instead of building a second one
+
     def run(self, batches: Sequence[Batch], on_episode: OnEpisode) -> None:
-        run_batches(self.runtime, batches, on_episode)
+        run_batches(self.runtime, batches, on_episode, self.resident)
 
 
 # process pool ---------------------------------------------------------------
@@ -164,9 +168,9 @@ EXECUTORS = ("local", "process", "ray")
 
 
 def make_executor(kind: str, runtime: RuntimeSpec, store_path: Path, workers: int | None = None,
-                  address: str | None = None) -> Executor:
+                  address: str | None = None, resident: Runtime | None = None) -> Executor:
     if kind == "local":
-        return LocalExecutor(runtime, store_path)
+        return LocalExecutor(runtime, store_path, resident)
     if kind == "process":
         return ProcessExecutor(runtime, store_path, workers or 2)
     if kind == "ray":

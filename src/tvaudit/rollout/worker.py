@@ -35,8 +35,8 @@ Batch = tuple[WorkUnit, ...]  # units of one condition, run in one lockstep call
 
 
 class ResidentWorker:
-    def __init__(self, spec: RuntimeSpec, env_cache_size: int = 1024):
-        self.runtime: Runtime = spec.build()
+    def __init__(self, spec: RuntimeSpec, env_cache_size: int = 256, runtime: Runtime | None = None):
+        self.runtime: Runtime = runtime or spec.build()  # a prebuilt runtime: the in-process executor's
         self._apply = spec.applier()
         self._env_cache_size = env_cache_size
         self._envs: OrderedDict[tuple[str, int], ClosedLoopEnv] = OrderedDict()
@@ -128,9 +128,10 @@ class ResidentWorker:
             self._envs.popitem()[1].close()
 
 
-def run_batches(spec: RuntimeSpec, batches: Sequence[Batch], sink: Callable[[EpisodeRecord], None]) -> None:
-    """Build a worker, run the batches in order, revert and close (the in-process path)."""
-    worker = ResidentWorker(spec)
+def run_batches(spec: RuntimeSpec, batches: Sequence[Batch], sink: Callable[[EpisodeRecord], None],
+                runtime: Runtime | None = None) -> None:
+    """Build a worker (or use `runtime`), run the batches in order, revert and close (the in-process path)."""
+    worker = ResidentWorker(spec, runtime=runtime)
     try:
         for batch in batches:
             worker.run(batch, sink)

@@ -1,0 +1,47 @@
+"""The constrained operating-point rule that picks alpha* from an alpha sweep.
+
+Paper (Experiments, "Constrained alpha selection"; Supp. B): among the swept
+alphas whose target SR is 0 % (configurable: <= target_max), take the one with
+the highest mean control SR; ties go to the smallest alpha. `prefer: smallest`
+takes the smallest qualifying alpha regardless of controls. The sweep rolls out
+controls only at qualifying alphas: the rule reads nothing else.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class AlphaRule(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    target_max: float = Field(0.0, ge=0, le=100, description="a target SR (percent) at or below this qualifies")
+    prefer: Literal["max_control", "smallest"] = "max_control"
+
+    def qualifies(self, target_sr: float) -> bool:
+        return target_sr <= self.target_max + 1e-9
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    alpha: float
+    target_sr: float  # percent
+    mean_control_sr: float | None  # percent; None where the controls were not rolled out
+
+
+def select_alpha(points: Sequence[SweepPoint], rule: AlphaRule = AlphaRule()) -> float | None:
+    """alpha* under `rule`, or None if no swept alpha suppresses the target enough."""
+    qualifying = sorted((p for p in points if rule.qualifies(p.target_sr)), key=lambda p: p.alpha)
+    if not qualifying:
+        return None
+    if rule.prefer == "smallest":
+        return qualifying[0].alpha
+    with_controls = [p for p in qualifying if p.mean_control_sr is not None]
+    if not with_controls:
+        return qualifying[0].alpha
+    best = max(p.mean_control_sr for p in with_controls)
+    return min(p.alpha for p in with_controls if p.mean_control_sr >= best - 1e-9)

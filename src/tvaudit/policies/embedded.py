@@ -1,0 +1,268 @@
+"""The embedded policy family: a small VLA-shaped network over (instruction, state).
+
+Components, named as the weights layer's built-in "tvaudit" component map expects:
+- `vlm.*`: input projections of the language embedding and the 39-d state (`vlm.lang_proj`,
+  `vlm.state_proj`), then `vlm.blocks.<N>.*`, a stack of pre-norm residual MLP blocks (the depth
+  bands), and `vlm.norm`. A residual MLP rather than a small transformer: on this CPU a d=64
+  4-layer transformer over tokens trained about 3x slower than a 3x256 MLP, and the audit needs
+  banks that build in minutes; with two input "tokens" attention buys little.
+- `proprio_projector.*`: a two-layer MLP over the gripper's own state (hand xyz + gripper opening,
+  now and one frame earlier), fed to the action head beside the VLM feature, as in MergeVLA.
+- `action_head.*`: one of three kinds,
+  "l1" continuous regression trained with L1 (MergeVLA / OpenVLA-OFT),
+  "discrete" 256 uniform bins per action dimension with cross-entropy (OpenVLA),
+  "flow" a flow-matching velocity field integrated with a few Euler steps from seeded noise (pi0).
+
+The instruction encoder is frozen and outside the checkpoint (policies/language.py).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import MutableMapping, Sequence
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from safetensors import safe_open
+from safetensors.torch import save_file
+from torch import nn
+
+from tvaudit.envs.metaworld import ACTION_DIM, OBS_DIM
+from tvaudit.errors import TvauditError
+from tvaudit.policies.base import EditablePolicy
+from tvaudit.policies.language import EMBED_DIM, InstructionEmbeddings
+
+HEADS = ("l1", "discrete", "flow")
+PROPRIO_INDEX = (0, 1, 2, 3, 18, 19, 20, 21)  # hand xyz + gripper, current and previous frame
+CONFIG_METADATA_KEY = "tvaudit.policy_config"
+
+
+class PolicyConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    head: Literal["l1", "discrete", "flow"] = "l1"
+    width: int = Field(256, ge=8)
+    depth: int = Field(6, ge=1)
+    proprio_width: int = Field(64, ge=4)
+    head_width: int = Field(256, ge=8)
+    bins: int = Field(256, ge=2)  # discrete head: bins per action dimension over [-1, 1]
+    flow_steps: int = Field(5, ge=1)  # flow head: Euler steps from noise (t=0) to action (t=1)
+
+
+class ResidualBlock(nn.Module):
+    def __init__(self, width: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(width)
+        self.fc1 = nn.Linear(width, width)
+        self.fc2 = nn.Linear(width, width)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return h + self.fc2(torch.nn.functional.gelu(self.fc1(self.norm(h))))
+
+
+class VLM(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.lang_proj = nn.Linear(EMBED_DIM, cfg.width)
+        self.state_proj = nn.Linear(OBS_DIM, cfg.width)
+        self.blocks = nn.ModuleList(ResidualBlock(cfg.width) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def forward(self, lang: torch.Tensor, state: torch.Tensor, hidden: list | None = None) -> torch.Tensor:
+        h = self.lang_proj(lang) + self.state_proj(state)
+        for block in self.blocks:
+            h = block(h)
+            if hidden is not None:
+                hidden.append(h)
+        return self.norm(h)
+
+
+def _mlp(d_in: int, width: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, width), nn.GELU(), nn.Linear(width, width), nn.GELU(), nn.Linear(width, d_out))
+
+
+class ProprioProjector(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.fc1 = nn.Linear(len(PROPRIO_INDEX), cfg.proprio_width)
+        self.fc2 = nn.Linear(cfg.proprio_width, cfg.proprio_width)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.fc2(torch.nn.functional.gelu(self.fc1(state[:, list(PROPRIO_INDEX)])))
+
+
+def bin_edges(bins: int) -> torch.Tensor:
+    return torch.linspace(-1.0, 1.0, bins + 1)
+
+
+def actions_to_bins(actions: torch.Tensor, bins: int) -> torch.Tensor:
+    """Uniform bins over [-1, 1]: bin b covers [-1 + 2b/bins, -1 + 2(b+1)/bins); 1.0 goes to the last bin."""
+    idx = torch.floor((actions.clamp(-1.0, 1.0) + 1.0) * (bins / 2.0)).long()
+    return idx.clamp(0, bins - 1)
+
+
+def bins_to_actions(idx: torch.Tensor, bins: int) -> torch.Tensor:
+    """Bin centres."""
+    return -1.0 + (idx.float() + 0.5) * (2.0 / bins)
+
+
+class ActionHead(nn.Module):
+    """Maps the fused feature (VLM output ++ proprio feature) to a 4-d action in [-1, 1]."""
+
+    def __init__(self, cfg: PolicyConfig, d_in: int):
+        super().__init__()
+        self.kind = cfg.head
+        self.bins = cfg.bins
+        self.flow_steps = cfg.flow_steps
+        if cfg.head == "l1":
+            self.net = _mlp(d_in, cfg.head_width, ACTION_DIM)
+        elif cfg.head == "discrete":
+            self.net = _mlp(d_in, cfg.head_width, ACTION_DIM * cfg.bins)
+        else:  # flow: v(cond, x_t, t)
+            self.net = _mlp(d_in + ACTION_DIM + 8, cfg.head_width, ACTION_DIM)
+
+    @staticmethod
+    def _time_features(t: torch.Tensor) -> torch.Tensor:
+        freqs = torch.tensor([1.0, 2.0, 4.0, 8.0]) * math.pi
+        return torch.cat([torch.sin(t * freqs), torch.cos(t * freqs)], dim=-1)
+
+    def velocity(self, feat: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([feat, x, self._time_features(t)], dim=-1))
+
+    def loss(self, feat: torch.Tensor, target: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        if self.kind == "l1":
+            return (self.net(feat) - target).abs().mean()
+        if self.kind == "discrete":
+            logits = self.net(feat).view(-1, ACTION_DIM, self.bins)
+            return nn.functional.cross_entropy(logits.reshape(-1, self.bins), actions_to_bins(target, self.bins).reshape(-1))
+        # flow matching with the linear path x_t = (1 - t) x0 + t x1, x0 ~ N(0, I): v* = x1 - x0
+        x0 = torch.randn(target.shape, generator=generator)
+        t = torch.rand((target.shape[0], 1), generator=generator)
+        xt = (1 - t) * x0 + t * target
+        return ((self.velocity(feat, xt, t) - (target - x0)) ** 2).mean()
+
+    def act(self, feat: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        if self.kind == "l1":
+            return self.net(feat).clamp(-1.0, 1.0)
+        if self.kind == "discrete":
+            logits = self.net(feat).view(-1, ACTION_DIM, self.bins)
+            return bins_to_actions(logits.argmax(-1), self.bins)
+        x = torch.randn((feat.shape[0], ACTION_DIM), generator=generator)
+        dt = 1.0 / self.flow_steps
+        for k in range(self.flow_steps):
+            t = torch.full((feat.shape[0], 1), k * dt)
+            x = x + dt * self.velocity(feat, x, t)
+        return x.clamp(-1.0, 1.0)
+
+
+class EmbeddedNet(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.vlm = VLM(cfg)
+        self.proprio_projector = ProprioProjector(cfg)
+        self.action_head = ActionHead(cfg, cfg.width + cfg.proprio_width)
+
+    def features(self, lang: torch.Tensor, state: torch.Tensor, hidden: list | None = None) -> torch.Tensor:
+        return torch.cat([self.vlm(lang, state, hidden), self.proprio_projector(state)], dim=-1)
+
+    def forward(self, lang: torch.Tensor, state: torch.Tensor, target: torch.Tensor, generator=None) -> torch.Tensor:
+        """The behaviour-cloning loss of the batch (PEFT wraps forward, so training calls this)."""
+        return self.action_head.loss(self.features(lang, state), target, generator)
+
+
+def init_net(cfg: PolicyConfig, seed: int) -> EmbeddedNet:
+    """A freshly initialized network; the same (cfg, seed) gives the same weights."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return EmbeddedNet(cfg)
+
+
+def save_checkpoint(net: EmbeddedNet, path: str | Path, metadata: dict[str, str] | None = None) -> Path:
+    """The network's state dict as safetensors, with its PolicyConfig in the header metadata."""
+    path = Path(path)
+    meta = {CONFIG_METADATA_KEY: net.cfg.model_dump_json(), **(metadata or {})}
+    tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    tmp.replace(path)
+    return path
+
+
+def read_config(path: str | Path) -> PolicyConfig:
+    path = Path(path)
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except Exception as e:
+        raise TvauditError(f"{path}: not a readable safetensors checkpoint ({e})") from e
+    if CONFIG_METADATA_KEY not in meta:
+        raise TvauditError(f"{path}: no {CONFIG_METADATA_KEY!r} in the safetensors metadata; not an embedded-policy checkpoint")
+    return PolicyConfig(**json.loads(meta[CONFIG_METADATA_KEY]))
+
+
+def load_net(path: str | Path) -> EmbeddedNet:
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    net = EmbeddedNet(read_config(path))
+    state = load_file(str(path))
+    expected = set(net.state_dict())
+    if set(state) != expected:
+        missing, extra = sorted(expected - set(state)), sorted(set(state) - expected)
+        raise TvauditError(f"{path}: keys do not match the embedded policy (missing {missing[:5]}, unexpected {extra[:5]})")
+    net.load_state_dict(state)
+    return net
+
+
+class EmbeddedPolicy(EditablePolicy):
+    """Batched inference of an EmbeddedNet: predict(obs, instructions) -> [B, 1, 4]."""
+
+    chunk_size = 1
+
+    def __init__(self, net: EmbeddedNet, seed: int = 0, embeddings: InstructionEmbeddings | None = None):
+        self.net = net.eval()
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+        self.seed = seed
+        self._embeddings = embeddings or InstructionEmbeddings()
+        self._generator = torch.Generator().manual_seed(seed)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, seed: int = 0, embeddings: InstructionEmbeddings | None = None) -> EmbeddedPolicy:
+        return cls(load_net(path), seed=seed, embeddings=embeddings)
+
+    @property
+    def config(self) -> PolicyConfig:
+        return self.net.cfg
+
+    def reset(self) -> None:
+        # flow-head noise restarts from the seed, so a batch of episodes replays exactly
+        self._generator = torch.Generator().manual_seed(self.seed)
+
+    def weights(self) -> MutableMapping[str, torch.Tensor]:
+        return dict(self.net.state_dict(keep_vars=False))
+
+    def _inputs(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        state = np.asarray(obs["state"], dtype=np.float32)
+        if state.ndim != 2 or state.shape[1] != OBS_DIM or state.shape[0] != len(instructions):
+            raise TvauditError(f"embedded policy: obs['state'] must be [B, {OBS_DIM}] with B = {len(instructions)} instructions (got {state.shape})")
+        return torch.from_numpy(self._embeddings.get(list(instructions))), torch.from_numpy(state)
+
+    @torch.no_grad()
+    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> np.ndarray:
+        lang, state = self._inputs(obs, instructions)
+        actions = self.net.action_head.act(self.net.features(lang, state), self._generator)
+        return actions.numpy()[:, None, :]
+
+    @torch.no_grad()
+    def hidden_states(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> list[torch.Tensor]:
+        """Per-block VLM hidden states [B, width] (block 0 first), for representation diagnostics."""
+        lang, state = self._inputs(obs, instructions)
+        hidden: list[torch.Tensor] = []
+        self.net.vlm(lang, state, hidden)
+        return hidden

@@ -1,0 +1,138 @@
+"""Demonstrations from Meta-World's scripted experts, cached on disk with a manifest.
+
+Each episode starts at an init index from DEMO_INDEX_START up (disjoint from the selection and
+held-out splits 0-39), executes the expert's action plus Gaussian noise (sigma about 0.3) and is
+kept only if it succeeds. The recorded label is the expert's clean action at each visited state
+(noise widens the visited states; the clean label keeps the target sharp). Everything is
+deterministic for (skill, seed): the noise of episode k comes from numpy's generator seeded with
+(seed, init index).
+
+The cache holds one safetensors file per (skill, settings) and a manifest next to it with the
+settings, counts and the file's sha256; a file whose hash does not match is rebuilt.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+
+from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
+from tvaudit.errors import TvauditError
+from tvaudit.paths import cache_dir
+
+DEMO_INDEX_START = 1000
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Demos:
+    skill: str
+    state: np.ndarray  # [N, 39] float32, visited states
+    action: np.ndarray  # [N, 4] float32, the expert's clean action there
+    episodes: int  # successful episodes kept
+    attempts: int  # episodes tried
+    sha256: str  # of the cached file
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _expert_action(expert, obs: np.ndarray) -> np.ndarray:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "Constant(s) may be too high": the env clips, and so do we
+        return np.clip(expert.get_action(obs), -1.0, 1.0)
+
+
+def run_noisy_expert(backend: MetaWorldBackend, suite: str, skill: str, init_index: int, sigma: float, seed: int,
+                     max_steps: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """One episode: (states [T, 39], clean expert actions [T, 4], success)."""
+    expert = scripted_expert(skill)
+    rng = np.random.default_rng([seed, init_index])
+    env = backend.make_env(suite, skill, init_index)
+    states, actions = [], []
+    success = False
+    try:
+        env.reset()
+        for _ in range(max_steps):
+            obs = env.observe()["state"]
+            a = _expert_action(expert, obs.astype(np.float64))
+            states.append(obs)
+            actions.append(a.astype(np.float32))
+            if env.step(np.clip(a + sigma * rng.standard_normal(4), -1.0, 1.0)):
+                success = True
+                break
+    finally:
+        env.close()
+    return np.asarray(states, np.float32).reshape(-1, 39), np.asarray(actions, np.float32).reshape(-1, 4), success
+
+
+def _settings(suite: str, skill: str, episodes: int, sigma: float, seed: int, max_steps: int) -> dict:
+    return {"format": FORMAT_VERSION, "suite": suite, "skill": skill, "episodes": episodes, "sigma": sigma, "seed": seed,
+            "max_steps": max_steps, "index_start": DEMO_INDEX_START}
+
+
+def demo_path(root: Path, settings: dict) -> Path:
+    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    return root / f"{settings['skill']}-{key}.safetensors"
+
+
+def _load_cached(path: Path, settings: dict) -> Demos | None:
+    manifest = path.with_suffix(".manifest.json")
+    try:
+        meta = json.loads(manifest.read_text())
+    except (OSError, ValueError):
+        return None
+    if meta.get("settings") != settings or not path.is_file() or file_sha256(path) != meta.get("sha256"):
+        return None  # stale or corrupt: rebuild, never trust it
+    arrays = load_file(str(path))
+    return Demos(settings["skill"], arrays["state"], arrays["action"], meta["kept"], meta["attempts"], meta["sha256"])
+
+
+def load_demos(backend: MetaWorldBackend, suite: str, skill: str, episodes: int, sigma: float = 0.3, seed: int = 0,
+               max_steps: int | None = None, root: Path | None = None) -> Demos:
+    """`episodes` successful noisy-expert episodes of `skill` (cached; built on first use)."""
+    backend.skill(suite, skill)
+    max_steps = max_steps or backend.suite(suite).max_steps
+    settings = _settings(suite, skill, episodes, sigma, seed, max_steps)
+    root = Path(root) if root is not None else cache_dir() / "demos"
+    path = demo_path(root, settings)
+    cached = _load_cached(path, settings)
+    if cached is not None:
+        return cached
+    states, actions = [], []
+    kept = attempts = 0
+    max_attempts = 4 * episodes  # some experts fail under noise; stop rather than loop forever
+    while kept < episodes and attempts < max_attempts:
+        s, a, ok = run_noisy_expert(backend, suite, skill, DEMO_INDEX_START + attempts, sigma, seed, max_steps)
+        attempts += 1
+        if ok:
+            states.append(s)
+            actions.append(a)
+            kept += 1
+    if kept == 0:
+        raise TvauditError(f"demos: the scripted expert of {skill!r} succeeded in none of {attempts} noisy episodes "
+                           f"(sigma {sigma}); lower the noise or leave the skill out")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+        save_file({"state": np.concatenate(states), "action": np.concatenate(actions)}, str(tmp))
+        os.replace(tmp, path)
+        digest = file_sha256(path)
+        path.with_suffix(".manifest.json").write_text(json.dumps(
+            {"settings": settings, "kept": kept, "attempts": attempts, "samples": int(sum(len(s) for s in states)),
+             "sha256": digest}, indent=1))
+    except OSError as e:
+        raise TvauditError(f"demos: cannot write the demo cache under {root} ({e}); set TVAUDIT_CACHE to a writable directory") from e
+    return Demos(skill, np.concatenate(states), np.concatenate(actions), kept, attempts, digest)

@@ -1,0 +1,64 @@
+import json
+from pathlib import Path
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from tvaudit.cli import stats_cmd
+from tvaudit.errors import TvauditError
+from tvaudit.stats import read_cells, summarize
+
+PHASE1 = Path(__file__).parent / "data" / "phase1_cells.csv"
+
+
+@pytest.fixture
+def app():
+    app = typer.Typer()
+    stats_cmd.register(app)
+    app.command("noop")(lambda: None)  # keep `summarize` a named subcommand
+    return app
+
+
+def invoke(app, *args):
+    return CliRunner().invoke(app, ["summarize", *map(str, args)])
+
+
+def test_summarize_writes_json_and_markdown(app, tmp_path):
+    out, md = tmp_path / "s.json", tmp_path / "unit.md"
+    res = invoke(app, PHASE1, "--json", out, "--markdown", md, "--seed", 5, "--n-bootstrap", 500)
+    assert res.exit_code == 0, res.output
+    assert "Minimum reporting unit" in res.output and "global collapse" in res.output
+    data = json.loads(out.read_text())
+    expect = summarize(read_cells(PHASE1), seed=5, n_bootstrap=500)
+    assert data["rows"] == json.loads(json.dumps(expect["rows"]))
+    assert data["paired_tests"] == json.loads(json.dumps(expect["paired_tests"]))
+    assert data["source"]["cells_csv"] == "phase1_cells.csv" and len(data["source"]["sha256"]) == 64
+    text = md.read_text()
+    assert "| neg_t0 | t0 | 0/20 | 0.0 [0.0, 16.1] | 38.3 | 38.3 | 0.0 (t3) | 0.0 | 100.0 | +40.0 | global collapse |" in text
+    assert "| baseline | 20/20 (100%) | 20/20 (100%) | 20/20 (100%) | 19/20 (95%) |" in text
+
+
+def test_threshold_options(app, tmp_path):
+    out = tmp_path / "s.json"
+    res = invoke(app, PHASE1, "--json", out, "--separation", 35, "--suppressed", 10, "--floor", 60,
+                 "--n-bootstrap", 100)
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["thresholds"] == {"suppressed": 10.0, "separation": 35.0, "floor": 60.0}
+    assert data["regime_counts"]["separation"] == 3
+
+
+def test_errors_before_writing(app, tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("edit,target,task,successes,trials\nbaseline,,t0,30,20\n")
+    out = tmp_path / "s.json"
+    res = invoke(app, bad, "--json", out)
+    assert isinstance(res.exception, TvauditError) and "line 2" in str(res.exception)
+    assert not out.exists()
+    out.write_text("keep")
+    res = invoke(app, PHASE1, "--json", out)
+    assert isinstance(res.exception, TvauditError) and "--force" in str(res.exception)
+    assert out.read_text() == "keep"
+    res = invoke(app, PHASE1, "--json", out, "--force", "--n-bootstrap", 100)
+    assert res.exit_code == 0 and json.loads(out.read_text())["schema"] == "tvaudit.summary/1"
