@@ -70,7 +70,7 @@ def train(model: nn.Module, data: TrainSet, steps: int, lr: float, batch_size: i
         loss.backward()
         nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
-        running.append(float(loss))
+        running.append(loss.item())
         if len(running) == log_every or step == steps - 1:
             curve.append(float(np.mean(running)))
             running = []
