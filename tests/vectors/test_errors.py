@@ -1,0 +1,132 @@
+"""Bad input: a clear TvauditError naming what and where, before anything is written."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from tvaudit.errors import TvauditError
+from tvaudit.vectors import edit_to_file, load_spec, parse_spec
+
+
+def edit(ckpt, tmp_path, **fields):
+    out = tmp_path / "out" / "o.safetensors"
+    out.parent.mkdir(exist_ok=True)
+    try:
+        return edit_to_file(parse_spec({"goal": ckpt["goal"], **fields}), out)
+    finally:
+        if not out.exists():
+            assert list(out.parent.iterdir()) == []
+
+
+@pytest.mark.parametrize("alpha", [0.0, -1.0, float("nan")])
+def test_alpha_must_be_positive(ckpt, tmp_path, alpha):
+    with pytest.raises(TvauditError, match="alpha must be > 0"):
+        edit(ckpt, tmp_path, op="negate", vectors=[ckpt["tau0"]], alpha=alpha)
+    with pytest.raises(TvauditError, match="alpha must be > 0"):
+        parse_spec({"op": "sequential_negate", "steps": [{"vector": "t", "alpha": alpha}]})
+
+
+def test_unknown_component(ckpt, tmp_path):
+    with pytest.raises(TvauditError, match="unknown component.*'vision'.*known: vlm"):
+        edit(ckpt, tmp_path, op="negate", vectors=[ckpt["tau0"]], alpha=1.0, components=["vision"])
+
+
+def test_absent_depth_band(ckpt, tmp_path):
+    with pytest.raises(TvauditError, match="layers 5-7 do not exist"):
+        edit(ckpt, tmp_path, op="negate", vectors=[ckpt["tau0"]], alpha=1.0, layers="5-7")
+
+
+def test_bad_layer_text():
+    with pytest.raises(TvauditError, match="layer"):
+        parse_spec({"op": "negate", "vectors": ["t"], "alpha": 1.0, "layers": "a-b"})
+
+
+def test_vector_with_extra_keys(ckpt, tmp_path):
+    tau = load_file(str(ckpt["tau0"]))
+    tau["language_model.model.layers.9.mlp.down_proj.weight"] = torch.zeros(2, 2)
+    tau["language_model.model.layers.8.mlp.down_proj.weight"] = torch.zeros(2, 2)
+    bad = tmp_path / "extra.safetensors"
+    save_file(tau, str(bad))
+    with pytest.raises(TvauditError, match=r"2 keys of task vector.*missing.*layers\.8\.mlp\.down_proj"):
+        edit(ckpt, tmp_path, op="negate", vectors=[bad], alpha=1.0)
+
+
+def test_base_with_missing_keys(ckpt, tmp_path):
+    from tvaudit.vectors import VectorCache, apply_inplace
+
+    base = load_file(str(ckpt["base"]))
+    base.pop("projector.fc1.weight")
+    bad = tmp_path / "base_missing.safetensors"
+    save_file(base, str(bad))
+    weights = load_file(str(ckpt["goal"]))
+    with pytest.raises(TvauditError, match=r"1 keys only in the resident weights.*projector\.fc1\.weight"):
+        apply_inplace(weights, parse_spec({"op": "compose", "anchor": "base", "base": bad, "vectors": [ckpt["tau0"]]}),
+                      cache=VectorCache())
+
+
+def test_shape_mismatch_names_key_and_both_shapes(ckpt, tmp_path):
+    tau = load_file(str(ckpt["tau0"]))
+    tau["projector.fc1.weight"] = torch.zeros(6, 8)
+    bad = tmp_path / "shape.safetensors"
+    save_file(tau, str(bad))
+    with pytest.raises(TvauditError, match=r"shape mismatch for 'projector\.fc1\.weight'.*\(6, 8\).*\(8, 6\)"):
+        edit(ckpt, tmp_path, op="negate", vectors=[bad], alpha=1.0)
+
+
+def test_non_finite_vector_names_key_and_file(ckpt, tmp_path):
+    tau = load_file(str(ckpt["tau0"]))
+    tau["action_head.model.fc1.bias"][1] = float("inf")
+    bad = tmp_path / "inf.safetensors"
+    save_file(tau, str(bad))
+    with pytest.raises(TvauditError, match=r"inf\.safetensors.*action_head\.model\.fc1\.bias.*non-finite"):
+        edit(ckpt, tmp_path, op="negate", vectors=[bad], alpha=1.0)
+    # also when only a first (global) pass reads it
+    with pytest.raises(TvauditError, match="non-finite"):
+        edit(ckpt, tmp_path, op="project", mode="mutual_orthogonal", vectors=[bad, ckpt["tau1"]])
+
+
+def test_missing_and_truncated_inputs(ckpt, tmp_path):
+    with pytest.raises(TvauditError, match="no such file"):
+        edit(ckpt, tmp_path, op="negate", vectors=[tmp_path / "nope.safetensors"], alpha=1.0)
+    cut = tmp_path / "cut.safetensors"
+    cut.write_bytes(ckpt["tau0"].read_bytes()[:-10])
+    with pytest.raises(TvauditError, match="truncated"):
+        edit(ckpt, tmp_path, op="negate", vectors=[cut], alpha=1.0)
+
+
+def test_spec_yaml_errors_name_file_and_field(tmp_path):
+    p = tmp_path / "edit.yaml"
+    p.write_text("op: ties\nvectors: [a.safetensors]\ndensity: 1.5\n")
+    with pytest.raises(TvauditError, match=r"edit\.yaml.*ties\.density"):
+        load_spec(p)
+    p.write_text("op: negate\nvectors: [a.safetensors]\nalpha: 1\nbogus: 2\n")
+    with pytest.raises(TvauditError, match=r"edit\.yaml.*bogus"):
+        load_spec(p)
+    p.write_text("op: shrink\n")
+    with pytest.raises(TvauditError, match=r"edit\.yaml.*op"):
+        load_spec(p)
+    p.write_text("op: compose\nvectors: [a]\nanchor: base\n")
+    with pytest.raises(TvauditError, match=r"edit\.yaml.*base"):
+        load_spec(p)
+    p.write_text("op: [\n")
+    with pytest.raises(TvauditError, match=r"edit\.yaml.*YAML"):
+        load_spec(p)
+
+
+def test_spec_yaml_paths_are_relative_to_the_file_and_inputs_listed(tmp_path):
+    (tmp_path / "sub").mkdir()
+    p = tmp_path / "sub" / "edit.yaml"
+    p.write_text("op: project\nmode: retain_orthogonal\ngoal: g.safetensors\nvectors: [t0.safetensors, t2.safetensors]\n"
+                 "retain: [t1.safetensors]\nalpha: 0.5\n")
+    spec = load_spec(p)
+    d = tmp_path / "sub"
+    assert spec.inputs() == [d / "g.safetensors", d / "t0.safetensors", d / "t2.safetensors", d / "t1.safetensors"]
+    seq = parse_spec({"op": "sequential_negate", "goal": "g", "steps": [{"vector": "a", "alpha": 1}, {"vector": "b", "alpha": 2}]})
+    assert [str(x) for x in seq.inputs()] == ["g", "a", "b"]
+
+
+def test_edit_to_file_needs_a_goal(ckpt, tmp_path):
+    with pytest.raises(TvauditError, match="goal"):
+        edit_to_file(parse_spec({"op": "negate", "vectors": [ckpt["tau0"]], "alpha": 1.0}), tmp_path / "o.safetensors")

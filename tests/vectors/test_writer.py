@@ -1,0 +1,109 @@
+"""The streaming writer: readable by safetensors, atomic, never overwrites without force."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file
+
+from tvaudit.errors import TvauditError
+from tvaudit.vectors import StreamingSafetensorsWriter, edit_to_file, manifest_path, parse_spec
+
+
+def entries(ts):
+    return [(k, tuple(v.shape), v.dtype) for k, v in ts.items()]
+
+
+def test_output_is_readable_by_safetensors_with_every_dtype(tmp_path):
+    ts = {
+        "a": torch.randn(3, 4),
+        "b": torch.randn(5).to(torch.bfloat16),
+        "c": torch.randn(2, 2).to(torch.float16),
+        "d": torch.arange(7, dtype=torch.int64),
+        "e": torch.tensor(3.5),
+        "f": torch.zeros(0, 4),
+        "g": torch.tensor([True, False]),
+    }
+    out = tmp_path / "x.safetensors"
+    with StreamingSafetensorsWriter(out, entries(ts), metadata={"k": "v"}) as w:
+        for k, v in ts.items():
+            w.write(k, v)
+    back = load_file(str(out))
+    assert set(back) == set(ts)
+    for k in ts:
+        assert back[k].dtype == ts[k].dtype and torch.equal(back[k], ts[k]), k
+    with safe_open(str(out), framework="pt") as f:
+        assert f.metadata() == {"k": "v"}
+    assert list(tmp_path.iterdir()) == [out]  # no temp file left
+
+
+def test_error_midway_leaves_nothing(tmp_path):
+    out = tmp_path / "x.safetensors"
+    ts = {"a": torch.ones(2), "b": torch.ones(3)}
+    with pytest.raises(RuntimeError):
+        with StreamingSafetensorsWriter(out, entries(ts)) as w:
+            w.write("a", ts["a"])
+            raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_wrong_tensor_or_missing_tensor_is_refused_and_nothing_left(tmp_path):
+    out = tmp_path / "x.safetensors"
+    ts = {"a": torch.ones(2), "b": torch.ones(3)}
+    with pytest.raises(TvauditError, match="expected 'a'"):
+        with StreamingSafetensorsWriter(out, entries(ts)) as w:
+            w.write("b", ts["b"])
+    with pytest.raises(TvauditError, match="never written"):
+        with StreamingSafetensorsWriter(out, entries(ts)) as w:
+            w.write("a", ts["a"])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_output_needs_force(ckpt, tmp_path):
+    spec = parse_spec({"op": "negate", "goal": ckpt["goal"], "vectors": [ckpt["tau0"]], "alpha": 1.0})
+    out = tmp_path / "o.safetensors"
+    out.write_bytes(b"keep me")
+    with pytest.raises(TvauditError, match="--force"):
+        edit_to_file(spec, out)
+    assert out.read_bytes() == b"keep me"
+    assert not manifest_path(out).exists()
+    edit_to_file(spec, out, force=True)
+    assert len(load_file(str(out))) == len(load_file(str(ckpt["goal"])))
+
+
+def test_manifest_records_inputs_operator_and_versions(ckpt, tmp_path):
+    import hashlib
+
+    spec = parse_spec({"op": "negate", "goal": ckpt["goal"], "vectors": [ckpt["tau0"], ckpt["tau1"]],
+                       "components": "vlm", "layers": "0-1"})
+    out = edit_to_file(spec, tmp_path / "o.safetensors")
+    m = json.loads(manifest_path(out).read_text())
+    assert m["operator"] == "negate"
+    for name in ("goal", "tau0", "tau1"):
+        assert m["inputs_sha256"][str(ckpt[name])] == hashlib.sha256(ckpt[name].read_bytes()).hexdigest()
+    assert m["params"]["effective_alpha"] == pytest.approx(1 / 2 ** 0.5)
+    assert m["params"]["components"] == ["vlm"] and m["params"]["layers"] == "0-1"
+    assert m["versions"]["torch"] == torch.__version__ and "safetensors" in m["versions"]
+    assert "created_utc" in m
+
+
+def test_non_finite_goal_aborts_without_output_and_inputs_unchanged(ckpt, tmp_path):
+    import hashlib
+
+    from safetensors.torch import save_file
+
+    goal = load_file(str(ckpt["goal"]))
+    goal["projector.fc1.weight"][0, 0] = float("nan")
+    bad = tmp_path / "badgoal.safetensors"
+    save_file(goal, str(bad))
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (bad, ckpt["tau0"])}
+    spec = parse_spec({"op": "negate", "goal": bad, "vectors": [ckpt["tau0"]], "alpha": 1.0})
+    out = tmp_path / "o" / "o.safetensors"
+    out.parent.mkdir()
+    with pytest.raises(TvauditError, match=r"projector\.fc1\.weight.*non-finite|non-finite.*projector"):
+        edit_to_file(spec, out)
+    assert list(out.parent.iterdir()) == []
+    assert before == {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in before}
