@@ -15,8 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
-
 from tvaudit.errors import TvauditError
 
 _ST_DTYPES = {
@@ -98,7 +96,13 @@ def read_safetensors_header(path: Path) -> dict:
 
 
 class SafetensorsFile(TensorSource):
-    """One .safetensors file."""
+    """One .safetensors file.
+
+    get() reads the tensor's bytes straight into a fresh tensor (offsets from the
+    header) instead of through safetensors' memory map: the map would make every
+    tensor ever read count in the resident set, and the same handle hands out the
+    same memory twice, so a caller modifying one tensor would change the next read.
+    """
 
     layout = "safetensors"
 
@@ -114,7 +118,9 @@ class SafetensorsFile(TensorSource):
             }
         except KeyError as e:
             raise TvauditError(f"{self.path}: unsupported tensor dtype {e}") from e
-        self._handle = None
+        with open(self.path, "rb") as fh:
+            self._data_start = 8 + struct.unpack("<Q", fh.read(8))[0]
+        self._offsets = {k: tuple(v["data_offsets"]) for k, v in header.items()}
 
     def keys(self) -> list[str]:
         return sorted(self._info)
@@ -128,9 +134,20 @@ class SafetensorsFile(TensorSource):
     def get(self, key: str) -> torch.Tensor:
         if key not in self._info:
             raise self._missing(key)
-        if self._handle is None:
-            self._handle = safe_open(str(self.path), framework="pt")
-        return self._handle.get_tensor(key)
+        info, (start, end) = self._info[key], self._offsets[key]
+        tensor = torch.empty(info.shape, dtype=info.dtype)
+        if tensor.numel() == 0:
+            return tensor
+        buf = tensor.reshape(-1).view(torch.uint8).numpy()
+        if buf.nbytes != end - start:
+            raise TvauditError(
+                f"{self.path}: corrupt safetensors header: {key!r} has {end - start} bytes for shape {info.shape}"
+            )
+        with open(self.path, "rb") as fh:
+            fh.seek(self._data_start + start)
+            if fh.readinto(buf) != buf.nbytes:
+                raise TvauditError(f"{self.path}: truncated while reading {key!r}; re-download or rebuild it")
+        return tensor
 
     def files(self) -> list[Path]:
         return [self.path]

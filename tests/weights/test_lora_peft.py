@@ -1,0 +1,148 @@
+"""PEFT LoRA dense deltas against PEFT's own merge_and_unload on small real torch models."""
+
+import warnings
+
+import pytest
+import torch
+import torch.nn as nn
+from peft import LoraConfig, get_peft_model
+from transformers import GPT2Config, GPT2Model
+from transformers.pytorch_utils import Conv1D
+
+from tvaudit.errors import TvauditError
+from tvaudit.weights import LoraAdapter, open_task_vector
+from tvaudit.weights.synthetic import write_safetensors
+
+
+class Tiny(nn.Module):
+    """Linear (square and not), Conv1D (fan_in_fan_out), Conv2d, Embedding and a head."""
+
+    def __init__(self):
+        super().__init__()
+        self.emb = nn.Embedding(11, 6)
+        self.blocks = nn.ModuleList(
+            nn.ModuleDict({"q": nn.Linear(6, 6), "up": nn.Linear(6, 5), "c": Conv1D(8, 6), "conv": nn.Conv2d(3, 4, 3)})
+            for _ in range(2)
+        )
+        self.head = nn.Linear(6, 3)
+
+
+def gpt2():
+    return GPT2Model(GPT2Config(n_layer=2, n_embd=8, n_head=2, vocab_size=17, n_positions=16))
+
+
+def merged_vs_tau(tmp_path, make_model, config, tweak=None):
+    """Save base + adapter, merge with PEFT, and compare base + tau with the merged weights."""
+    torch.manual_seed(0)
+    model = make_model()
+    base = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    write_safetensors(tmp_path / "base.safetensors", base)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        peft_model = get_peft_model(model, config)
+        if tweak:
+            tweak(peft_model)
+        peft_model.save_pretrained(tmp_path / "adapter")
+        merged = peft_model.merge_and_unload().state_dict()
+    tau = open_task_vector(tmp_path / "adapter", tmp_path / "base.safetensors")
+    assert set(merged) == set(base)
+    changed = {k for k in base if not torch.equal(merged[k], base[k])}
+    assert changed == set(tau.keys())  # tau holds exactly the keys the adapter changes
+    for k in tau.keys():
+        assert tau.info(k).dtype == torch.float32
+        torch.testing.assert_close(base[k] + tau.get(k), merged[k], rtol=0, atol=1e-6)
+    return tau
+
+
+def test_plain_lora_linear_conv_embedding(tmp_path):
+    cfg = LoraConfig(r=4, lora_alpha=8, target_modules=["q", "up", "conv", "emb"], init_lora_weights=False)
+    tau = merged_vs_tau(tmp_path, Tiny, cfg)
+    assert "emb.weight" in tau and "blocks.1.conv.weight" in tau
+    adapter = LoraAdapter(tmp_path / "adapter")
+    assert adapter.modules["blocks.0.q"].scale == 2.0
+    assert adapter.modules["emb"].kind == "embedding"
+    assert adapter.info("emb.weight").shape == (11, 6)
+
+
+def test_rslora(tmp_path):
+    cfg = LoraConfig(r=4, lora_alpha=6, use_rslora=True, target_modules=["q", "up"], init_lora_weights=False)
+    merged_vs_tau(tmp_path, Tiny, cfg)
+    assert LoraAdapter(tmp_path / "adapter").modules["blocks.0.up"].scale == pytest.approx(6 / 2)
+
+
+def test_rank_and_alpha_patterns(tmp_path):
+    # "q" matches blocks.*.q as a suffix; "blocks.1.up" only that module; PEFT's own matching rule decides.
+    cfg = LoraConfig(
+        r=4, lora_alpha=8, target_modules=["q", "up"], init_lora_weights=False,
+        rank_pattern={"blocks.1.up": 2, "q": 3}, alpha_pattern={"blocks.0.q": 5},
+    )
+    merged_vs_tau(tmp_path, Tiny, cfg)
+    mods = LoraAdapter(tmp_path / "adapter").modules
+    assert (mods["blocks.0.q"].r, mods["blocks.0.q"].alpha) == (3, 5)
+    assert (mods["blocks.1.q"].r, mods["blocks.1.q"].alpha) == (3, 8)
+    assert (mods["blocks.1.up"].r, mods["blocks.0.up"].r) == (2, 4)
+
+
+def test_fan_in_fan_out_gpt2_conv1d(tmp_path):
+    # GPT2's c_attn (8 -> 24) and the square c_proj (8 -> 8) are Conv1D: weights stored (in, out).
+    cfg = LoraConfig(r=2, lora_alpha=4, target_modules=["c_attn", "c_proj", "c_fc"], fan_in_fan_out=True,
+                     init_lora_weights=False)
+    tau = merged_vs_tau(tmp_path, gpt2, cfg)
+    assert tau.info("h.0.attn.c_attn.weight").shape == (8, 24)
+
+
+def test_mixed_linear_and_conv1d(tmp_path):
+    # PEFT decides fan_in_fan_out per module type; with the base given, the reader does the same.
+    cfg = LoraConfig(r=2, lora_alpha=4, target_modules=["up", "c"], init_lora_weights=False)
+    merged_vs_tau(tmp_path, Tiny, cfg)
+
+
+def test_gpt2_embedding(tmp_path):
+    cfg = LoraConfig(r=2, lora_alpha=4, target_modules=["wte", "c_attn"], init_lora_weights=False)
+    merged_vs_tau(tmp_path, gpt2, cfg)
+
+
+def test_modules_to_save(tmp_path):
+    def train_head(pm):
+        head = pm.base_model.model.head.modules_to_save["default"]
+        head.weight.data += 0.25
+        head.bias.data -= 0.5
+
+    cfg = LoraConfig(r=2, lora_alpha=4, target_modules=["q"], modules_to_save=["head"], init_lora_weights=False)
+    tau = merged_vs_tau(tmp_path, Tiny, cfg, tweak=train_head)
+    adapter = LoraAdapter(tmp_path / "adapter")
+    assert adapter.full_keys() == ["head.bias", "head.weight"]
+    torch.testing.assert_close(tau.get("head.bias"), torch.full((3,), -0.5), atol=1e-6, rtol=0)
+
+
+def test_lora_bias(tmp_path):
+    cfg = LoraConfig(r=2, lora_alpha=4, target_modules=["q"], lora_bias=True, init_lora_weights=False)
+
+    def train_bias(pm):
+        for i in range(2):
+            pm.base_model.model.blocks[i]["q"].lora_B["default"].bias.data += 0.1 * (i + 1)
+
+    tau = merged_vs_tau(tmp_path, Tiny, cfg, tweak=train_bias)
+    assert "blocks.1.q.bias" in tau
+
+
+def test_dora_refused(tmp_path):
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pm = get_peft_model(Tiny(), LoraConfig(r=2, lora_alpha=4, target_modules=["q"], use_dora=True))
+        pm.save_pretrained(tmp_path / "dora")
+    with pytest.raises(TvauditError, match="DoRA"):
+        LoraAdapter(tmp_path / "dora")
+
+
+def test_other_adapter_types_refused(tmp_path):
+    from peft import IA3Config
+
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pm = get_peft_model(Tiny(), IA3Config(target_modules=["q"], feedforward_modules=[]))
+        pm.save_pretrained(tmp_path / "ia3")
+    with pytest.raises(TvauditError, match="'IA3' is not supported; only PEFT LoRA"):
+        LoraAdapter(tmp_path / "ia3")
