@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -16,6 +14,7 @@ from rich.table import Table
 from tvaudit.errors import TvauditError
 from tvaudit.report import tables, write_report
 from tvaudit.stats import Thresholds, read_cells, summarize, write_cells
+from tvaudit.stats.files import write_atomic
 
 _REGIME_STYLE = {"separation": "green", "resistant": "blue", "global collapse": "red", "non-diagnostic": "dim"}
 
@@ -41,19 +40,6 @@ def print_summary(summary: dict, console: Console) -> None:
     console.print(_rich(tables.matrix_table(summary), "Target x control matrix (x/n)"))
     for label, value in tables.aggregates(summary):
         console.print(f"[bold]{label}:[/] {value}", highlight=False)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write via a temporary file in the same folder, so a crash never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def summarize_cmd(
@@ -86,12 +72,12 @@ def summarize_cmd(
     print_summary(summary, console)
     text = json.dumps(summary, indent=2) + "\n"
     if json_out is not None:
-        write_text_atomic(json_out, text)
+        write_atomic(json_out, text)
     if markdown is not None:
-        write_text_atomic(markdown, tables.reporting_unit_markdown(summary))
+        write_atomic(markdown, tables.reporting_unit_markdown(summary))
     if report_dir is not None:
         write_cells(cells, report_dir / "cells.csv", force=force)
-        write_text_atomic(report_dir / "summary.json", text)
+        write_atomic(report_dir / "summary.json", text)
         console.print(f"report: {write_report(report_dir)}")
 
 

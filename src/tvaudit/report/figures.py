@@ -27,8 +27,8 @@ REGIME_STYLE: dict[str, dict[str, Any]] = {
 SR_CMAP = "YlGnBu"
 
 
-def _new_figure(width: float, height: float) -> Figure:
-    fig = Figure(figsize=(width, height), dpi=110)
+def _new_figure(width: float, height: float, layout: str | None = None) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=110, layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
@@ -37,6 +37,19 @@ def to_png(fig: Figure) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     return buf.getvalue()
+
+
+def _label_points(ax, points: Sequence[tuple[float, float, str]], **text_kw: Any) -> None:
+    """Annotate points; labels of near-coincident points are joined, so none overprint."""
+    groups: list[tuple[float, float, list[str]]] = []
+    for x, y, name in points:
+        near = next((g for g in groups if abs(g[0] - x) < 3 and abs(g[1] - y) < 3), None)
+        if near is None:
+            groups.append((x, y, [name]))
+        elif name not in near[2]:
+            near[2].append(name)
+    for x, y, names in groups:
+        ax.annotate(", ".join(names), (x, y), xytext=(6, 4), textcoords="offset points", **text_kw)
 
 
 def _regime_legend(ax, regimes: Sequence[str]) -> None:
@@ -119,18 +132,11 @@ def target_control_scatter(summary: Summary) -> Figure | None:
     ax = fig.add_subplot()
     ax.axvline(t["suppressed"], color="0.4", linestyle="--", linewidth=1)
     ax.axhline(t["separation"], color="0.4", linestyle="--", linewidth=1)
-    labels: list[tuple[float, float, list[str]]] = []  # near-coincident points share one label
     for r in rows:
-        x, y = r["target_sr"], r["raw_mean_control"]
         style = REGIME_STYLE.get(r.get("regime"), {"marker": ".", "color": "black"})
-        ax.plot(x, y, linestyle="none", markersize=9, markeredgewidth=2, **style)
-        near = next((lab for lab in labels if abs(lab[0] - x) < 3 and abs(lab[1] - y) < 3), None)
-        if near is None:
-            labels.append((x, y, [r.get("target") or r["edit"]]))
-        else:
-            near[2].append(r.get("target") or r["edit"])
-    for x, y, names in labels:
-        ax.annotate(", ".join(names), (x, y), xytext=(6, 4), textcoords="offset points", fontsize=8)
+        ax.plot(r["target_sr"], r["raw_mean_control"], linestyle="none", markersize=9, markeredgewidth=2, **style)
+    _label_points(ax, [(r["target_sr"], r["raw_mean_control"], r.get("target") or r["edit"]) for r in rows],
+                  fontsize=8)
     quadrant = {"color": "0.55", "fontsize": 8, "style": "italic"}
     ax.text(t["suppressed"] / 2, 102, "separation", ha="center", va="top", **quadrant)
     ax.text(t["suppressed"] / 2, t["separation"] - 2, "global\ncollapse", ha="center", va="top", **quadrant)
@@ -167,9 +173,8 @@ def alpha_frontier(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
         xs = [p["target_sr"] for p in points]
         ys = [p["mean_control_sr"] for p in points]
         ax.plot(xs, ys, marker="o", markersize=4, color=color, label=target)
-        for p in points:
-            ax.annotate(f"{p['alpha']:g}", (p["target_sr"], p["mean_control_sr"]), xytext=(3, 3),
-                        textcoords="offset points", fontsize=7, color=color)
+        _label_points(ax, [(p["target_sr"], p["mean_control_sr"], f"{p['alpha']:g}") for p in points],
+                      fontsize=7, color=color)
         star = next((p for p in points if target in alpha_star and math.isclose(p["alpha"], alpha_star[target])), None)
         if star is not None:
             ax.plot(star["target_sr"], star["mean_control_sr"], marker="D", markersize=11, color=color,
@@ -204,7 +209,7 @@ def heldout_bars(summary: Summary) -> Figure | None:
     worst = [r.get("worst_control") for r in rows]
     ax.plot([xi for xi, w in zip(x, worst, strict=True) if w is not None], [w for w in worst if w is not None],
             marker="D", color="#d62828", markeredgecolor="black", linestyle="none", markersize=8,
-            label="worst single control SR %")
+            label="worst single control SR %", clip_on=False, zorder=3)
     ax.set_xticks(x, labels, fontsize=8)
     ax.set_ylim(0, 110)
     ax.set_ylabel("percent")
@@ -222,7 +227,7 @@ def dose_response(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
     targets = list(sweep)
     ncols = min(5, len(targets))
     nrows = math.ceil(len(targets) / ncols)
-    fig = _new_figure(2.6 * ncols + 0.8, 2.3 * nrows + 0.6)
+    fig = _new_figure(2.6 * ncols + 0.8, 2.3 * nrows + 0.8, layout="constrained")
     axes = fig.subplots(nrows, ncols, squeeze=False, sharey=True)
     for ax, target in zip(axes.flat, targets):
         points = _sweep_points(sweep, target)

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -14,21 +12,11 @@ from tvaudit.report import figures as F
 from tvaudit.report.html import index_html
 from tvaudit.report.tables import reporting_unit_markdown
 from tvaudit.stats import read_cells, summarize
+from tvaudit.stats.files import write_atomic
 
 REQUIRED_KEYS = ("tasks", "baseline", "rows", "cells", "thresholds", "offdiag_mean", "offdiag_cells",
                  "regime_counts", "separation_cr_mean")
 FIGURES = ("matrix_heatmap", "target_control_scatter", "heldout_bars", "alpha_frontier", "dose_response")
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def load_summary(run_dir: Path) -> tuple[dict[str, Any], list[str]]:
@@ -101,8 +89,8 @@ def write_report(run_dir: Path) -> Path:
         if png is None:
             path.unlink(missing_ok=True)
         else:
-            _write_atomic(path, png)
-    _write_atomic(run_dir / "report.md", markdown.encode("utf-8"))
+            write_atomic(path, png)
+    write_atomic(run_dir / "report.md", markdown)
     index = run_dir / "index.html"
-    _write_atomic(index, page.encode("utf-8"))
+    write_atomic(index, page)
     return index

@@ -8,13 +8,14 @@ Long-format CSV with header `edit,target,task,successes,trials`; the edit named
 from __future__ import annotations
 
 import csv
+import io
 import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from tvaudit.errors import TvauditError
+from tvaudit.stats.files import write_atomic
 
 BASELINE = "baseline"
 COLUMNS = ("edit", "target", "task", "successes", "trials")
@@ -151,16 +152,9 @@ def write_cells(cells: Iterable[Cell], path: str | os.PathLike[str], *, force: b
     if path.exists() and not force:
         raise TvauditError(f"{path} exists; pass force to overwrite it")
     ordered = [c for c in cells if c.is_baseline] + [c for c in cells if not c.is_baseline]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle, lineterminator="\n")
-            writer.writerow(COLUMNS)
-            for c in ordered:
-                writer.writerow([c.edit, c.target or "", c.task, c.successes, c.trials])
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(COLUMNS)
+    for c in ordered:
+        writer.writerow([c.edit, c.target or "", c.task, c.successes, c.trials])
+    return write_atomic(path, buf.getvalue())

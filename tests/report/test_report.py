@@ -1,0 +1,173 @@
+import base64
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from tvaudit.errors import TvauditError
+from tvaudit.report import write_report
+from tvaudit.report import figures as F
+from tvaudit.report.writer import FIGURES
+from tvaudit.stats import read_cells, summarize, wilson_interval, write_cells
+
+DATA = Path(__file__).parents[1] / "stats" / "data"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+# Supp. tab:appendix_sweep (tgt, ctl) for t0 and t3, n=20; None = controls not measured
+SWEEP = {
+    "t0": [(0.5, 60, 83), (0.6, 10, 77), (0.7, 0, 75), (0.8, 0, 75), (0.9, 0, None), (1.0, 0, 38), (1.5, 0, 0)],
+    "t3": [(0.5, 95, 93), (0.6, 85, 97), (0.9, 25, 73), (1.0, 0, 53), (1.1, 0, 30), (1.5, 0, 0)],
+}
+
+
+def sweep_points(points):
+    out = []
+    for alpha, tgt, ctl in points:
+        x = tgt // 5
+        out.append({"alpha": alpha, "target_sr": float(tgt), "mean_control_sr": ctl,
+                    "target_ci": list(wilson_interval(x, 20))})
+    return out
+
+
+def make_run(tmp_path, *, extras=True):
+    run = tmp_path / "run"
+    cells = read_cells(DATA / "phase1_cells.csv")
+    write_cells(cells, run / "cells.csv")
+    summary = summarize(cells, seed=0, n_bootstrap=500)
+    if extras:
+        summary["alpha_star"] = {"t0": 0.7, "t3": 1.0}
+        summary["sweep"] = {t: sweep_points(p) for t, p in SWEEP.items()}
+        summary["heldout"] = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0, n_bootstrap=500)
+        summary["run"] = {"config": "phase1.yaml", "seeds": [0], "versions": {"tvaudit": "0.1.0"}}
+    (run / "summary.json").write_text(json.dumps(summary))
+    return run, summary
+
+
+def test_full_report(tmp_path):
+    run, summary = make_run(tmp_path)
+    index = write_report(run)
+    assert index == run / "index.html"
+    for name in FIGURES:
+        png = (run / "figures" / f"{name}.png").read_bytes()
+        assert png.startswith(PNG_MAGIC)
+        image = imread(run / "figures" / f"{name}.png")
+        assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 200
+        assert image.std() > 0.05  # not blank
+    page = index.read_text()
+    # self-contained: every image inline, nothing fetched from elsewhere
+    embedded = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", page)
+    assert len(embedded) == len(FIGURES)
+    assert all(base64.b64decode(e).startswith(PNG_MAGIC) for e in embedded)
+    assert not re.search(r"(src|href)=['\"](?!data:)", page)
+    assert "<script" not in page and "<link" not in page
+    # the tables are inline
+    assert "<td>neg_t0</td><td>t0</td><td>0/20</td><td>0.0 [0.0, 16.1]</td>" in page
+    assert "<td><b>0/20 (0%)</b></td>" in page  # a target cell of the matrix
+    assert "<td>neg_t6@1.25</td>" in page  # held-out rows present
+    assert "phase1.yaml" in page
+    md = (run / "report.md").read_text()
+    assert md.startswith("# Minimum reporting unit")
+    assert "## Held-out validation" in md and "| neg_t0@0.75 | t0 | 0.7 | 0/20 |" in md
+
+
+def test_markdown_matrix_matches_cells(tmp_path):
+    run, _ = make_run(tmp_path, extras=False)
+    write_report(run)
+    md = (run / "report.md").read_text()
+    matrix = md.split("## Target x control matrix")[1].split("\n\n")[1].splitlines()
+    tasks = [h.strip() for h in matrix[0].strip("|").split("|")][1:]
+    parsed = {}
+    for line in matrix[2:]:
+        fields = [f.strip().strip("*") for f in line.strip("|").split("|")]
+        for task, text in zip(tasks, fields[1:], strict=True):
+            x, n = re.match(r"(\d+)/(\d+)", text).groups()
+            parsed[(fields[0], task)] = (int(x), int(n))
+    cells = {(c.edit, c.task): (c.successes, c.trials) for c in read_cells(DATA / "phase1_cells.csv")}
+    assert parsed == cells
+
+
+def test_heatmap_plots_the_cells():
+    cells = read_cells(DATA / "phase1_cells.csv")
+    summary = summarize(cells, seed=0, n_bootstrap=100)
+    fig = F.matrix_heatmap(summary)
+    base_ax, matrix_ax = fig.axes[0], fig.axes[1]
+    plotted = np.asarray(matrix_ax.images[0].get_array())
+    edits = list(dict.fromkeys(c.edit for c in cells if c.edit != "baseline"))
+    tasks = ["t0", "t1", "t2", "t3"]
+    by = {(c.edit, c.task): 100 * c.successes / c.trials for c in cells}
+    assert np.allclose(plotted, [[by[(e, t)] for t in tasks] for e in edits])
+    assert np.allclose(np.asarray(base_ax.images[0].get_array()), [[by[("baseline", t)] for t in tasks]])
+    # one outline per row with a target, on the diagonal
+    outlines = [(p.get_x() + 0.5, p.get_y() + 0.5) for p in matrix_ax.patches]
+    assert outlines == [(i, i) for i in range(4)]
+    # regime strip: marker shape per row, in row order
+    strip = fig.axes[2]
+    assert [line.get_marker() for line in strip.lines] == ["^", "s", "o", "o"]
+    assert [t.get_text() for t in strip.texts] == ["n/a"]  # the target-less random row
+
+
+def test_figures_skipped_without_their_data(tmp_path):
+    run, _ = make_run(tmp_path, extras=False)
+    stale = run / "figures"
+    stale.mkdir()
+    (stale / "dose_response.png").write_bytes(b"old")
+    page = write_report(run).read_text()
+    present = sorted(p.stem for p in (run / "figures").glob("*.png"))
+    assert present == ["matrix_heatmap", "target_control_scatter"]
+    for what in ("held-out retention: not drawn", "alpha frontier: not drawn", "dose-response: not drawn"):
+        assert what in page
+
+
+def test_frontier_marks_alpha_star():
+    fig = F.alpha_frontier({t: sweep_points(p) for t, p in SWEEP.items()}, {"t0": 0.7})
+    ax = fig.axes[0]
+    diamonds = [line for line in ax.lines if line.get_marker() == "D" and len(line.get_xdata())]
+    assert [(float(d.get_xdata()[0]), float(d.get_ydata()[0])) for d in diamonds] == [(0.0, 75.0)]
+    # points without controls are left off the frontier (t0 at 0.9)
+    t0 = next(line for line in ax.lines if line.get_label() == "t0")
+    assert list(t0.get_xdata()) == [60, 10, 0, 0, 0, 0]
+    assert F.alpha_frontier(None, None) is None
+    assert F.alpha_frontier({"t0": [{"alpha": 1.0, "target_sr": 0.0, "mean_control_sr": None}]}, None) is None
+
+
+def test_heldout_bars_data(tmp_path):
+    held = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0, n_bootstrap=100)
+    fig = F.heldout_bars({"heldout": held, "alpha_star": {"t0": 0.75}})
+    ax = fig.axes[0]
+    assert [round(b.get_height()) for b in ax.patches] == [78, 65, 48, 65, 4]
+    worst = next(line for line in ax.lines if line.get_marker() == "D")
+    assert list(worst.get_ydata()) == [35, 0, 0, 0, 0]
+    assert "alpha* 0.75" in ax.get_xticklabels()[0].get_text()
+
+
+def test_bad_run_dirs_leave_nothing(tmp_path):
+    with pytest.raises(TvauditError, match="has no cells.csv"):
+        write_report(tmp_path)
+    run, summary = make_run(tmp_path, extras=False)
+    summary["cells"][0]["successes"] = 3
+    (run / "summary.json").write_text(json.dumps(summary))
+    with pytest.raises(TvauditError, match="stale"):
+        write_report(run)
+    (run / "summary.json").write_text("{not json")
+    with pytest.raises(TvauditError, match="cannot read .*summary.json"):
+        write_report(run)
+    (run / "summary.json").write_text(json.dumps({"rows": []}))
+    with pytest.raises(TvauditError, match="lacks key"):
+        write_report(run)
+    summary["cells"][0]["successes"] = 20
+    summary["sweep"] = {"t0": [{"target_sr": 0}]}
+    (run / "summary.json").write_text(json.dumps(summary))
+    with pytest.raises(TvauditError, match=r"sweep\['t0'\]\[0\] needs"):
+        write_report(run)
+    assert sorted(p.name for p in run.iterdir()) == ["cells.csv", "summary.json"]
+
+
+def test_summary_computed_when_absent(tmp_path):
+    run, _ = make_run(tmp_path, extras=False)
+    (run / "summary.json").unlink()
+    page = write_report(run).read_text()
+    assert "summary.json was absent" in page
+    assert not (run / "summary.json").exists()
