@@ -119,7 +119,13 @@ def expected_success(gain: float, k: int, init_index: int, max_steps: int) -> bo
 
 
 def build_runtime(n_skills: int = 4, gains: Sequence[float] | None = None, max_steps: int = 40,
-                  faults: dict[str, str] | None = None, marker_dir: str | None = None, step_sleep: float = 0.0) -> Runtime:
+                  faults: dict[str, str] | None = None, marker_dir: str | None = None, step_sleep: float = 0.0,
+                  goal: str | None = None) -> Runtime:
+    """gains from `gains`, or from a theta_goal checkpoint file `goal` (key head.gain), else all 1."""
+    if goal is not None:
+        from safetensors.torch import load_file
+
+        gains = load_file(goal)["head.gain"].tolist()
     gains = list(gains) if gains is not None else [1.0] * n_skills
     backend = PointMassBackend(n_skills, max_steps, faults, marker_dir, step_sleep)
     identity = "gains:" + ",".join(f"{g:.6f}" for g in gains)
@@ -153,6 +159,11 @@ def apply_delta(weights, spec: DeltaSpec) -> _Undo:
     for k, t in tau.items():
         weights[k].sub_(spec.alpha * t)
     return _Undo(weights, saved)
+
+
+def write_goal(path: Path, gains: Sequence[float]) -> Path:
+    save_file({"head.gain": torch.tensor(list(gains), dtype=torch.float32)}, str(path))
+    return path
 
 
 def write_tau(path: Path, n_skills: int, k: int, leak: float = 0.0) -> Path:

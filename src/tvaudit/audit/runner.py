@@ -118,9 +118,6 @@ class Audit:
             if not Path(path).exists():
                 raise TvauditError(f"task vector of {s!r} not found: {path} (check the plan's checkpoints, or "
                                    "rebuild the bank)")
-        for p in (src.goal, src.base):
-            if p is not None and not Path(p).exists():
-                raise TvauditError(f"checkpoint not found: {p}")
         return skills
 
     def _dry_apply(self, runtime: Runtime, items: Sequence[Labelled]) -> None:
@@ -197,6 +194,9 @@ class Audit:
     def run(self) -> dict[str, Any]:
         plan = self.plan
         self.src = resolve_sources(plan)
+        for p in (self.src.goal, self.src.base):
+            if p is not None and not Path(p).exists():
+                raise TvauditError(f"checkpoint not found: {p} (check the plan's `checkpoints:`)")
         self.runtime = self.src.runtime.build()
         skills = self._validate(self.src, self.runtime)
         self.skills = skills
