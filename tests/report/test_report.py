@@ -171,3 +171,22 @@ def test_summary_computed_when_absent(tmp_path):
     page = write_report(run).read_text()
     assert "summary.json was absent" in page
     assert not (run / "summary.json").exists()
+
+
+def test_optional_sections(tmp_path):
+    run, summary = make_run(tmp_path, extras=False)
+    summary["collapse_k"] = [{"k": 2, "set": ["t0", "t2"], "alpha": 0.7071, "target_sr": 0.0, "control_sr": 10.0}]
+    summary["probes"] = [{"label": "sign_plus_t0", "target": "t0",
+                          "cells": {"t0": {"successes": 10, "trials": 20, "sr": 50.0},
+                                    "t1": {"successes": 18, "trials": 20, "sr": 90.0}}}]
+    summary["errors"] = [{"label": "neg_t0", "skill": "t1", "init_index": 3, "error": "MuJoCo instability"}]
+    summary["heldout"] = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0, n_bootstrap=50)["rows"]
+    (run / "summary.json").write_text(json.dumps(summary))
+    page = write_report(run).read_text()
+    md = (run / "report.md").read_text()
+    for text in (page, md):
+        assert "t0, t2" in text and "0.71" in text
+        assert "t0 10/20 (50%), t1 18/20 (90%)" in text
+        assert "1 episode" in text or "error (excluded from trials): 1" in text
+    # held-out rows given as a plain list are drawn too
+    assert (run / "figures" / "heldout_bars.png").exists()

@@ -33,7 +33,10 @@ def test_summarize_writes_json_and_markdown(app, tmp_path):
     expect = summarize(read_cells(PHASE1), seed=5, n_bootstrap=500)
     assert data["rows"] == json.loads(json.dumps(expect["rows"]))
     assert data["paired_tests"] == json.loads(json.dumps(expect["paired_tests"]))
-    assert data["source"]["cells_csv"] == "phase1_cells.csv" and len(data["source"]["sha256"]) == 64
+    import hashlib
+
+    assert data["run"]["inputs"] == {"phase1_cells.csv": hashlib.sha256(PHASE1.read_bytes()).hexdigest()}
+    assert data["run"]["seed"] == 5 and data["run"]["packages"]["scipy"]
     text = md.read_text()
     assert "| neg_t0 | t0 | 0/20 | 0.0 [0.0, 16.1] | 38.3 | 38.3 | 0.0 (t3) | 0.0 | 100.0 | +40.0 | global collapse |" in text
     assert "| baseline | 20/20 (100%) | 20/20 (100%) | 20/20 (100%) | 19/20 (95%) |" in text

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from importlib import metadata
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -67,7 +68,13 @@ def summarize_cmd(
     cells = read_cells(cells_csv)
     summary = summarize(cells, thresholds=Thresholds(suppressed, separation, floor), seed=seed,
                         n_bootstrap=n_bootstrap)
-    summary["source"] = {"cells_csv": cells_csv.name, "sha256": _sha256(cells_csv)}
+    summary["run"] = {
+        "command": "tvaudit summarize",
+        "seed": seed,
+        "n_bootstrap": n_bootstrap,
+        "inputs": {cells_csv.name: _sha256(cells_csv)},
+        "packages": {name: _version(name) for name in ("tvaudit", "numpy", "scipy", "statsmodels", "matplotlib")},
+    }
     console = Console()
     print_summary(summary, console)
     text = json.dumps(summary, indent=2) + "\n"
@@ -79,6 +86,13 @@ def summarize_cmd(
         write_cells(cells, report_dir / "cells.csv", force=force)
         write_atomic(report_dir / "summary.json", text)
         console.print(f"report: {write_report(report_dir)}")
+
+
+def _version(package: str) -> str | None:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return None
 
 
 def _sha256(path: Path) -> str:

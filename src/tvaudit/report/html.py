@@ -7,8 +7,8 @@ import html
 import json
 from collections.abc import Mapping
 
-from tvaudit.report.tables import Summary, Table, aggregates, heldout_rows, matrix_table, paired_table, \
-    sensitivity_table, unit_table
+from tvaudit.report.tables import Summary, Table, aggregates, collapse_table, heldout_rows, matrix_table, \
+    paired_table, probes_table, sensitivity_table, unit_table
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;max-width:1200px;
@@ -107,6 +107,13 @@ def index_html(summary: Summary, figures: Mapping[str, bytes | None], notes: lis
         "read their tests as descriptive.</p>",
         table_html(paired_table(summary)),
     ]
+    for title, table in (("Multi-skill negation (collapse-k)", collapse_table(summary)),
+                         ("Probes", probes_table(summary))):
+        if table[1]:
+            parts += [f"<h2>{title}</h2>", table_html(table)]
+    if summary.get("errors"):
+        parts.append(f"<p class='note'>{len(summary['errors'])} episode(s) raised an error and are excluded from "
+                     "the trials; see <code>errors</code> in summary.json.</p>")
     if summary.get("run"):
         parts += ["<h2>Run</h2>", f"<pre>{html.escape(json.dumps(summary['run'], indent=2, default=str))}</pre>"]
     parts.append("</body></html>\n")

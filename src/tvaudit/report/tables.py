@@ -3,6 +3,7 @@ markdown here and to rich / HTML by their callers, so every view shows the same 
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -103,6 +104,25 @@ def _p(p: float | None) -> str:
     return "—" if p is None else f"{p:.2g}"
 
 
+def collapse_table(summary: Summary) -> Table:
+    """Multi-skill (collapse-k) edits: mean SR over the negated set and over the remaining skills."""
+    header = ["k", "Negated set", "alpha", "Target SR %", "Control SR %"]
+    body = [[str(e["k"]), ", ".join(e["set"]), pct(e.get("alpha"), 2), pct(e.get("target_sr")),
+             pct(e.get("control_sr"))] for e in summary.get("collapse_k") or []]
+    return header, body
+
+
+def probes_table(summary: Summary) -> Table:
+    """Probe conditions (sign, random direction, composition, component, paraphrase ...): every cell x/n."""
+    header = ["Probe", "Target", "Cells (x/n, SR %)"]
+    body = []
+    for p in summary.get("probes") or []:
+        cells = p.get("cells") or {}
+        text = ", ".join(f"{t} {c['successes']}/{c['trials']} ({c['sr']:.0f}%)" for t, c in cells.items())
+        body.append([str(p.get("label")), p.get("target") or "—", text or "—"])
+    return header, body
+
+
 def aggregates(summary: Summary) -> list[tuple[str, str]]:
     """(label, value) lines under the tables: the honest aggregate and the regime tally."""
     counts = summary["regime_counts"]
@@ -158,7 +178,13 @@ def reporting_unit_markdown(summary: Summary) -> str:
     parts += ["", "## Threshold sensitivity (regime counts)", "", markdown_table(sensitivity_table(summary)),
               "", "## Paired row tests (target SR vs same-row mean control)", "",
               markdown_table(paired_table(summary))]
+    for title, table in (("Multi-skill negation (collapse-k)", collapse_table(summary)),
+                         ("Probes", probes_table(summary))):
+        if table[1]:
+            parts += ["", f"## {title}", "", markdown_table(table)]
+    if summary.get("errors"):
+        parts += ["", f"Episodes that raised an error (excluded from trials): {len(summary['errors'])}; "
+                  "listed under `errors` in summary.json."]
     if summary.get("run"):
-        parts += ["", "## Run", ""]
-        parts += [f"- **{k}:** `{v}`" for k, v in summary["run"].items()]
+        parts += ["", "## Run", "", "```json", json.dumps(summary["run"], indent=2, default=str), "```"]
     return "\n".join(parts) + "\n"
