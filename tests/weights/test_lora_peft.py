@@ -146,3 +146,16 @@ def test_other_adapter_types_refused(tmp_path):
         pm.save_pretrained(tmp_path / "ia3")
     with pytest.raises(TvauditError, match="'IA3' is not supported; only PEFT LoRA"):
         LoraAdapter(tmp_path / "ia3")
+
+
+def test_pattern_rule_is_peft_rule():
+    from peft.utils.other import get_pattern_key
+
+    from tvaudit.weights.lora import pattern_key
+
+    patterns = {"q": 1, "layers.1.up": 2, r"layers\.[23]\.v": 3, "model.layers.0.k": 4, "xk": 5}
+    modules = ["layers.0.q", "layers.0.xq", "q", "layers.1.up", "a.layers.1.up", "layers.11.up", "layers.2.v",
+               "model.layers.3.v", "layers.4.v", "model.layers.0.k", "layers.0.k", "layers.0.xk", "layers.0.k.xk"]
+    for m in modules:
+        ours = pattern_key(patterns, m)
+        assert patterns.get(ours, 0) == patterns.get(get_pattern_key(list(patterns), m), 0), m

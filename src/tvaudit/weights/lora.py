@@ -192,12 +192,8 @@ class LoraAdapter(TensorSource):
         r, alpha = self.config["r"], self.config.get("lora_alpha", 8)
         rank_pattern = self.config.get("rank_pattern") or {}
         alpha_pattern = self.config.get("alpha_pattern") or {}
-        if rank_pattern or alpha_pattern:
-            # PEFT's own rule, so a pattern key matches exactly the modules PEFT gave it to.
-            from peft.utils.other import get_pattern_key
-
-            r = rank_pattern.get(get_pattern_key(list(rank_pattern), module), r)
-            alpha = alpha_pattern.get(get_pattern_key(list(alpha_pattern), module), alpha)
+        r = rank_pattern.get(pattern_key(rank_pattern, module), r)
+        alpha = alpha_pattern.get(pattern_key(alpha_pattern, module), alpha)
         return r, alpha
 
     # -- TensorSource ----------------------------------------------------------
@@ -259,6 +255,16 @@ def dense_delta(a: torch.Tensor, b: torch.Tensor, kind: str, scale: float, fan_i
         if kind == "embedding" or fan_in_fan_out:
             delta = delta.T
     return (delta * scale).contiguous()
+
+
+def pattern_key(patterns, module: str) -> str | None:
+    """The first rank_pattern / alpha_pattern key that applies to a module, by PEFT's rule:
+    the key is a regex that must match a dot-aligned suffix of the module name
+    ("q" matches "layers.0.q" but not "layers.0.xq"; "layers\\.[01]\\.q" matches a range)."""
+    for key in patterns:
+        if re.match(rf"(.*\.)?({key})$", module):
+            return key
+    return None
 
 
 def _resolve_fan_in_fan_out(key: str, shape, configured: bool, base: TensorSource | None) -> bool:
