@@ -127,9 +127,12 @@ def aggregates(summary: Summary) -> list[tuple[str, str]]:
     """(label, value) lines under the tables: the honest aggregate and the regime tally."""
     counts = summary["regime_counts"]
     t = summary["thresholds"]
+    def percent(x: float | None) -> str:
+        return "—" if x is None else f"{x:.1f}%"
+
     return [
-        ("Off-diagonal mean SR (all rows)", f"{pct(summary['offdiag_mean'])}% over {summary['offdiag_cells']} cells"),
-        ("Separation-row CR mean", f"{pct(summary['separation_cr_mean'])}%"),
+        ("Off-diagonal mean SR (all rows)", f"{percent(summary['offdiag_mean'])} over {summary['offdiag_cells']} cells"),
+        ("Separation-row CR mean", percent(summary["separation_cr_mean"])),
         ("Regimes", ", ".join(f"{REGIME_LABELS[k]} {v}" for k, v in counts.items())),
         ("Thresholds", f"suppressed <= {t['suppressed']:g}%, separation needs raw mean control >= "
                        f"{t['separation']:g}%, diagnostic floor {t['floor']:g}% baseline"),
