@@ -10,7 +10,7 @@ from transformers import GPT2Config, GPT2Model
 from transformers.pytorch_utils import Conv1D
 
 from tvaudit.errors import TvauditError
-from tvaudit.weights import LoraAdapter, open_task_vector
+from tvaudit.weights import LoraAdapter, open_expert, open_task_vector
 from tvaudit.weights.synthetic import write_safetensors
 
 
@@ -51,6 +51,10 @@ def merged_vs_tau(tmp_path, make_model, config, tweak=None):
     for k in tau.keys():
         assert tau.info(k).dtype == torch.float32
         torch.testing.assert_close(base[k] + tau.get(k), merged[k], rtol=0, atol=1e-6)
+    expert = open_expert(tmp_path / "adapter", tmp_path / "base.safetensors")
+    assert expert.keys() == sorted(base)
+    for k in base:
+        torch.testing.assert_close(expert.get(k), merged[k], rtol=0, atol=1e-6)
     return tau
 
 

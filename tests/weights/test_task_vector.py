@@ -174,3 +174,31 @@ def test_mergevla_expert_against_base_without_heads(tmp_path, mergevla_expert):
     vlm_only = write_safetensors(tmp_path / "vlm.safetensors", synthetic.openvla_vlm_tensors(0))
     with pytest.raises(TvauditError, match="keys of expert part .* missing from base"):
         open_task_vector(mergevla_expert, vlm_only)
+
+
+def test_adapter_name_kept_in_keys(tmp_path):
+    base = tiny_base()
+    a, b = torch.randn(2, 4), torch.randn(4, 2)
+    d = tmp_path / "named"
+    write_safetensors(d / "adapter_model.safetensors", {
+        "base_model.model.layers.1.q.lora_A.default.weight": a,
+        "base_model.model.layers.1.q.lora_B.default.weight": b,
+    })
+    (d / "adapter_config.json").write_text(json.dumps({"peft_type": "LORA", "r": 2, "lora_alpha": 2}))
+    tau = open_task_vector(d, DictSource(base))
+    assert tau.keys() == ["layers.1.q.weight"]
+    np.testing.assert_allclose(f64(tau.get("layers.1.q.weight")), f64(b) @ f64(a), rtol=1e-5, atol=1e-6)
+
+
+def test_open_expert_keeps_base_dtypes(mergevla_base, mergevla_expert):
+    from tvaudit.weights import open_expert
+
+    base = open_checkpoint(mergevla_base)
+    expert = open_expert(mergevla_expert, mergevla_base)
+    tau = open_task_vector(mergevla_expert, mergevla_base)
+    assert expert.keys() == base.keys()
+    for k in base.keys():
+        got = expert.get(k)
+        assert got.dtype == base.info(k).dtype
+        want = base.get(k).to(torch.float32) + (tau.get(k) if k in tau else 0)
+        torch.testing.assert_close(got, want.to(got.dtype))

@@ -82,6 +82,11 @@ def open_checkpoint(path: str | Path, layout: str | None = None) -> TensorSource
     return _open_as(path, detect_layout(path))
 
 
+def as_source(checkpoint: str | Path | TensorSource) -> TensorSource:
+    """A TensorSource as is, or a path opened with open_checkpoint."""
+    return checkpoint if isinstance(checkpoint, TensorSource) else open_checkpoint(checkpoint)
+
+
 def detect_layout(path: Path) -> str:
     """The layout name of a checkpoint path (see the module docstring)."""
     path = Path(path)

@@ -46,8 +46,9 @@ UNSUPPORTED_FLAGS = {
     "into a full checkpoint first",
     "use_bdlora": "block-diagonal LoRA (use_bdlora) is not read yet; merge the adapter into a full checkpoint first",
 }
-_FACTOR = re.compile(r"^(?P<module>.+)\.(?P<factor>lora_A|lora_B)\.(?P<param>weight|bias)$")
-_EMBEDDING_FACTOR = re.compile(r"^(?P<module>.+)\.(?P<factor>lora_embedding_A|lora_embedding_B)$")
+# PEFT strips the adapter name ("default") when saving; hand-saved state dicts may keep it.
+_FACTOR = re.compile(r"^(?P<module>.+)\.(?P<factor>lora_A|lora_B)(?:\.[^.]+)?\.(?P<param>weight|bias)$")
+_EMBEDDING_FACTOR = re.compile(r"^(?P<module>.+)\.(?P<factor>lora_embedding_A|lora_embedding_B)(?:\.[^.]+)?$")
 _FOREIGN_MARKERS = {
     "lora_magnitude_vector": "a DoRA magnitude vector (DoRA is refused: it has no additive dense delta)",
     "trainable_tokens_delta": "a trainable-tokens delta (not read yet)",

@@ -15,7 +15,7 @@ import torch
 
 from tvaudit.errors import TvauditError
 from tvaudit.weights.composite import PrefixedSource
-from tvaudit.weights.layouts import ADAPTER_CONFIG, ADAPTER_SUBDIR, head_checkpoints, open_checkpoint
+from tvaudit.weights.layouts import ADAPTER_CONFIG, ADAPTER_SUBDIR, as_source, head_checkpoints, open_checkpoint
 from tvaudit.weights.lora import AdapterFullTensors, LoraAdapter, is_peft_adapter
 from tvaudit.weights.pt import PtFile
 from tvaudit.weights.source import TensorInfo, TensorSource
@@ -78,7 +78,7 @@ class TaskVectorSource(TensorSource):
 
 def open_task_vector(expert: str | Path | TensorSource, base: str | Path | TensorSource) -> TaskVectorSource:
     """tau = expert - base, lazily; every key and shape is checked against the base first."""
-    base_src = base if isinstance(base, TensorSource) else open_checkpoint(base)
+    base_src = as_source(base)
     if isinstance(expert, TensorSource):
         return _full_difference(expert, base_src)
     path = Path(expert)
@@ -104,3 +104,34 @@ def _full_difference(expert: TensorSource, base: TensorSource) -> TaskVectorSour
 
 def _floating(dtype: torch.dtype) -> bool:
     return dtype.is_floating_point or dtype.is_complex
+
+
+class ExpertWeights(TensorSource):
+    """theta_exp = theta_base + tau for every base key, each in the base dtype (an expert given as an adapter)."""
+
+    def __init__(self, tau: TaskVectorSource):
+        self.tau, self.base = tau, tau.base
+        self.path, self.layout = tau.path, tau.base.layout
+
+    def keys(self) -> list[str]:
+        return self.base.keys()
+
+    def info(self, key: str) -> TensorInfo:
+        return self.base.info(key)
+
+    def get(self, key: str) -> torch.Tensor:
+        theta = self.base.get(key)
+        if key not in self.tau:
+            return theta
+        return (theta.to(torch.float32) + self.tau.get(key)).to(theta.dtype)
+
+    def files(self) -> list[Path]:
+        return self.tau.files()
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.base
+
+
+def open_expert(expert: str | Path | TensorSource, base: str | Path | TensorSource) -> ExpertWeights:
+    """The full weights of an expert given in any form open_task_vector reads (adapter, expert dir, checkpoint)."""
+    return ExpertWeights(open_task_vector(expert, base))
