@@ -167,3 +167,16 @@ def test_parse_layers():
     for bad in ("a", "3-1", "1-", ""):
         with pytest.raises(TvauditError):
             parse_layers(bad)
+
+
+def test_plain_sharded_openvla_gets_mergevla_map(tmp_path):
+    src = open_checkpoint(synthetic.write_sharded(tmp_path / "hf", synthetic.openvla_vlm_tensors(0), 2))
+    assert src.layout == "sharded"
+    cmap = component_map_for(src)
+    assert cmap.name == "mergevla" and cmap.covered(src.keys()) == len(src.keys())
+
+
+def test_select_non_strict_keeps_present_layers(mergevla_base):
+    keys = open_checkpoint(mergevla_base).keys()
+    got = builtin_component_map("mergevla").select(keys, ["vlm"], layers=range(1, 8), strict=False)
+    assert got == sorted(k for k in keys if k.startswith("language_model.model.layers.1."))

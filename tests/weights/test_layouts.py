@@ -193,3 +193,26 @@ def test_corrupt_pt(tmp_path):
     f.write_bytes(f.read_bytes()[:40])
     with pytest.raises(TvauditError, match="h.pt"):
         open_checkpoint(f)
+
+
+def test_legacy_pt_format(tmp_path):
+    t = {"w": torch.randn(2, 3)}
+    torch.save({f"module.{k}": v for k, v in t.items()}, tmp_path / "old.pt", _use_new_zipfile_serialization=False)
+    assert_same(open_checkpoint(tmp_path / "old.pt"), t)
+
+
+def test_index_file_path_opens_sharded(tmp_path):
+    t = tensors()
+    d = write_sharded(tmp_path / "s", t, 2)
+    src = open_checkpoint(d / "model.safetensors.index.json")
+    assert src.layout == "sharded"
+    assert_same(src, t)
+
+
+def test_head_key_defined_twice(tmp_path):
+    d = synthetic.write_mergevla_base(tmp_path / "m")
+    vlm = synthetic.openvla_vlm_tensors(0)
+    vlm["action_head.model.fc1.weight"] = torch.zeros(1)
+    write_safetensors(d / "model.safetensors", vlm)
+    with pytest.raises(TvauditError, match="'action_head.model.fc1.weight' is defined twice"):
+        open_checkpoint(d)

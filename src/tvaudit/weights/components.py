@@ -138,11 +138,15 @@ class ComponentMap:
         keys: Iterable[str],
         components: Sequence[str] | None = None,
         layers: Iterable[int] | None = None,
+        strict: bool = True,
     ) -> list[str]:
         """Keys in the given components (None: all keys) and, if layers are given, at those depth indices.
 
         With layers, keys that have no depth index (embeddings, norms outside the
-        layer stack, components without a layer rule) are left out.
+        layer stack, components without a layer rule) are left out. strict: a
+        requested layer that none of the keys has is an error (a typo'd band
+        would otherwise select nothing); pass False for key sets that cover only
+        some layers (an adapter on layers 0-11 restricted to 8-15).
         """
         keys = list(keys)
         if components is not None:
@@ -159,7 +163,7 @@ class ComponentMap:
         want = set(layers)
         present = {self.layer(k) for k in keys} - {None}
         missing = sorted(want - present)
-        if missing:
+        if missing and strict:
             scope = f"components {', '.join(components)}" if components else "the checkpoint"
             have = _ranges(sorted(present)) if present else "none"
             raise TvauditError(
