@@ -128,7 +128,15 @@ class LiberoEnv(ClosedLoopEnv):
     def reset(self) -> None:
         if self._sim is None:
             self._sim = self._backend._acquire(self.suite, self.skill)
-        self._sim.reset()
+        # LIBERO re-samples the fixtures' placement (model.body_pos, not in the init state) on every
+        # reset from numpy's global RNG: seed it for this reset only, so every episode of a skill
+        # sees the same layout whatever ran before on this simulator
+        saved = np.random.get_state()
+        try:
+            self._sim.seed(self._backend.seed)
+            self._sim.reset()
+        finally:
+            np.random.set_state(saved)
         self._obs = self._sim.set_init_state(self._backend.init_states(self.suite, self.skill)[self.init_index])
         for _ in range(self._backend.wait_steps):
             self._obs, _, _, _ = self._sim.step(NOOP)
@@ -242,7 +250,6 @@ class LiberoBackend(EnvBackend):
                                  camera_widths=self.render_size, hard_reset=False)
         for camera in CAMERAS.values():
             sim.env.modify_observable(f"{camera}_image", "enabled", False)
-        sim.seed(self.seed)
         return sim
 
     def _release(self, suite: str, skill: str, sim) -> None:
