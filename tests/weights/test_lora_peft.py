@@ -163,3 +163,19 @@ def test_pattern_rule_is_peft_rule():
     for m in modules:
         ours = pattern_key(patterns, m)
         assert patterns.get(ours, 0) == patterns.get(get_pattern_key(list(patterns), m), 0), m
+
+
+def test_bin_adapter_equals_safetensors_adapter(tmp_path):
+    cfg = LoraConfig(r=2, lora_alpha=4, target_modules=["q", "emb"], init_lora_weights=False)
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pm = get_peft_model(Tiny(), cfg)
+        pm.save_pretrained(tmp_path / "st")
+        pm.save_pretrained(tmp_path / "bin", safe_serialization=False)
+    assert (tmp_path / "bin" / "adapter_model.bin").is_file()
+    st, bn = LoraAdapter(tmp_path / "st"), LoraAdapter(tmp_path / "bin")
+    assert st.keys() == bn.keys() == ["blocks.0.q.weight", "blocks.1.q.weight", "emb.weight"]
+    for k in st.keys():
+        assert torch.equal(st.get(k), bn.get(k))
+    assert any(f.name == "adapter_model.bin" for f in bn.files())

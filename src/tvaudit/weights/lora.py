@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 
 from tvaudit.errors import TvauditError
-from tvaudit.weights.pt import load_pt_state_dict
-from tvaudit.weights.source import DictSource, SafetensorsFile, TensorInfo, TensorSource
+from tvaudit.weights.pt import PtFile
+from tvaudit.weights.source import SafetensorsFile, TensorInfo, TensorSource
 
 CONFIG_NAME = "adapter_config.json"
 WEIGHT_NAMES = ("adapter_model.safetensors", "adapter_model.bin")
@@ -127,9 +127,7 @@ class LoraAdapter(TensorSource):
         for name in WEIGHT_NAMES:
             file = self.path / name
             if file.is_file():
-                if name.endswith(".safetensors"):
-                    return SafetensorsFile(file)
-                return DictSource(load_pt_state_dict(file), name=str(file))  # adapters are small
+                return SafetensorsFile(file) if name.endswith(".safetensors") else PtFile(file)
         raise TvauditError(f"{self.path}: no adapter weights (looked for {', '.join(WEIGHT_NAMES)})")
 
     def _parse_keys(self, base: TensorSource | None) -> tuple[dict[str, LoraModule], dict[str, str]]:
