@@ -216,3 +216,32 @@ def test_head_key_defined_twice(tmp_path):
     write_safetensors(d / "model.safetensors", vlm)
     with pytest.raises(TvauditError, match="'action_head.model.fc1.weight' is defined twice"):
         open_checkpoint(d)
+
+
+def raw_safetensors(path, header: dict, data: bytes):
+    blob = json.dumps(header).encode()
+    path.write_bytes(len(blob).to_bytes(8, "little") + blob + data)
+    return path
+
+
+def test_header_offsets_disagree_with_shape(tmp_path):
+    f = raw_safetensors(tmp_path / "x.safetensors", {"w": {"dtype": "F32", "shape": [4], "data_offsets": [0, 8]}},
+                        bytes(8))
+    src = open_checkpoint(f)
+    with pytest.raises(TvauditError, match="corrupt safetensors header: 'w' has 8 bytes for shape \\(4,\\)"):
+        src.get("w")
+
+
+def test_unsupported_dtype(tmp_path):
+    f = raw_safetensors(tmp_path / "x.safetensors", {"w": {"dtype": "C64", "shape": [1], "data_offsets": [0, 8]}},
+                        bytes(8))
+    with pytest.raises(TvauditError, match="unsupported tensor dtype 'C64'"):
+        open_checkpoint(f)
+
+
+def test_fp8_and_unsigned_dtypes_read(tmp_path):
+    t = {"f8": torch.randn(4).to(torch.float8_e4m3fn), "u16": torch.tensor([1, 2, 60000], dtype=torch.int32).to(torch.uint16)}
+    src = open_checkpoint(write_safetensors(tmp_path / "x.safetensors", t))
+    assert src.info("f8").dtype == torch.float8_e4m3fn
+    assert torch.equal(src.get("f8").view(torch.uint8), t["f8"].view(torch.uint8))
+    assert torch.equal(src.get("u16").to(torch.int32), t["u16"].to(torch.int32))
