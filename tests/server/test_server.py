@@ -127,8 +127,7 @@ def test_unknown_endpoint_and_policy_bug_are_reported():
             remote.predict(make_obs(3), INSTR)
         with pytest.raises(TvauditError, match="no endpoint POST /nope"):
             remote._call("/nope", {})
-        with pytest.raises(TvauditError, match="exposes no weights|no weights-layer edits|bad edit spec"):
-            # the default editor needs tvaudit.vectors; Broken is editable, so the spec is what fails
+        with pytest.raises(TvauditError, match="apply_edit: invalid edit spec: .*'not-an-op'"):
             remote.apply_edit({"op": "not-an-op"})
         assert remote.health()["policy"] == "Broken"  # the server kept serving
 
@@ -165,3 +164,25 @@ def test_the_edit_applier_serves_local_and_remote_policies_alike(server):
     assert remote.predict(obs, INSTR).tobytes() == before.tobytes()
     with pytest.raises(TvauditError, match="live on the server"):
         remote.weights()["bias"]
+
+
+def test_weights_layer_negation_over_the_server_is_exact(tmp_path):
+    """The default editor: tvaudit.vectors.apply_inplace of a negate spec, paths as seen by the server."""
+    from safetensors.torch import save_file
+
+    served = TinyPolicy(seed=3)
+    g = torch.Generator().manual_seed(11)
+    tau = {k: 0.1 * torch.randn(v.shape, generator=g) for k, v in served.weights().items()}
+    save_file(tau, str(tmp_path / "tau.safetensors"))
+    expected = TinyPolicy(seed=3)  # independent: theta_goal - 0.5 tau by hand
+    with torch.no_grad():
+        for k, v in expected.weights().items():
+            v.sub_(0.5 * tau[k])
+    obs = make_obs(3, 2)
+    with PolicyServer(served) as s:
+        remote = RemotePolicy(s.url, timeout=10)
+        before = remote.predict(obs, INSTR)
+        remote.apply_edit({"op": "negate", "vectors": [str(tmp_path / "tau.safetensors")], "alpha": 0.5})
+        np.testing.assert_allclose(remote.predict(obs, INSTR), expected.predict(obs, INSTR), rtol=0, atol=1e-5)
+        assert remote.clear_edit() is True
+        assert remote.predict(obs, INSTR).tobytes() == before.tobytes()
