@@ -107,3 +107,22 @@ def test_non_finite_goal_aborts_without_output_and_inputs_unchanged(ckpt, tmp_pa
         edit_to_file(spec, out)
     assert list(out.parent.iterdir()) == []
     assert before == {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in before}
+
+
+def test_input_hash_cache_notices_changed_files(tmp_path, monkeypatch):
+    import hashlib
+
+    from tvaudit.vectors import hashing
+
+    monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path / "cache"))
+    f = tmp_path / "x.bin"
+    f.write_bytes(b"a" * 100)
+    calls = []
+    orig = hashing._hash
+    monkeypatch.setattr(hashing, "_hash", lambda p: calls.append(p) or orig(p))
+    assert hashing.file_sha256(f) == hashlib.sha256(b"a" * 100).hexdigest()
+    assert hashing.file_sha256(f) == hashlib.sha256(b"a" * 100).hexdigest()
+    assert len(calls) == 1  # remembered
+    f.write_bytes(b"b" * 101)
+    assert hashing.file_sha256(f) == hashlib.sha256(b"b" * 101).hexdigest()
+    assert len(calls) == 2  # size/mtime changed: hashed again

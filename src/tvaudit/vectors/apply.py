@@ -22,16 +22,17 @@ from tvaudit.vectors import registry
 from tvaudit.vectors.gram import accumulate_gram, sq_norm
 from tvaudit.vectors.restrict import select_keys
 from tvaudit.vectors.spec import EditSpec, spec_params
+from tvaudit.vectors.hashing import file_hashes
 from tvaudit.vectors.writer import (
     StreamingSafetensorsWriter,
     build_manifest,
     check_writable,
-    file_hashes,
     manifest_path,
     write_json_atomic,
 )
 from tvaudit.weights.source import DictSource, TensorInfo, TensorSource
-from tvaudit.weights.validate import check_finite, check_same_keys, check_shapes, check_subset
+from tvaudit.weights.validate import check_finite as _full_check_finite
+from tvaudit.weights.validate import check_same_keys, check_shapes, check_subset
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -42,20 +43,32 @@ def open_source(path: Path) -> TensorSource:
     return open_checkpoint(Path(path))
 
 
+def check_finite(t: torch.Tensor, key: str, where: str) -> None:
+    """Refuse NaN / inf. One reduction (min and max propagate NaN and inf) instead of an
+    elementwise mask, which is ~10x slower on multi-GB checkpoints; the full check runs
+    only to word the error."""
+    if t.is_floating_point() and t.numel():
+        lo, hi = torch.aminmax(t)
+        if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
+            _full_check_finite(t, key, where)
+
+
 class VectorCache:
     """Task vectors kept in memory as float32 (CPU), so an alpha sweep reads each file once.
 
-    Memory: the float32 size of every cached vector. Cached tensors are shared; the
+    Memory: the float32 size of every cached vector, on `device` (put it on the policy's
+    device so a GPU sweep adds without host copies). Cached tensors are shared; the
     operators never modify their inputs.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
         self._sources: dict[Path, _CachedSource] = {}
 
     def source(self, path: str | Path) -> TensorSource:
         path = Path(path)
         if path not in self._sources:
-            self._sources[path] = _CachedSource(open_source(path))
+            self._sources[path] = _CachedSource(open_source(path), self.device)
         return self._sources[path]
 
     def clear(self) -> None:
@@ -63,8 +76,8 @@ class VectorCache:
 
 
 class _CachedSource(TensorSource):
-    def __init__(self, inner: TensorSource):
-        self.inner, self.path = inner, inner.path
+    def __init__(self, inner: TensorSource, device: torch.device):
+        self.inner, self.path, self.device = inner, inner.path, device
         self._t: dict[str, torch.Tensor] = {}
 
     def keys(self):
@@ -77,7 +90,7 @@ class _CachedSource(TensorSource):
         if key not in self._t:
             t = self.inner.get(key)
             check_finite(t, key, str(self.path))
-            self._t[key] = t.float()
+            self._t[key] = t.float().to(self.device)
         return self._t[key]
 
     def files(self):
@@ -97,8 +110,12 @@ class EditPlan:
     keys: list[str]  # every anchor key, in output order
     selected: list[str]  # keys whose delta may be non-zero
     delta: Callable[[str], torch.Tensor | None]  # key -> float32 delta (None: unchanged)
+    add_to: Callable[[str, torch.Tensor], bool]  # add the delta into a float32 tensor; False if unchanged
     scale: float = 1.0  # rel_norm rescaling applied inside `delta`
     stats: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.selected_set = set(self.selected)
 
 
 def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource], component_map) -> EditPlan:
@@ -119,7 +136,8 @@ def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource],
                 continue
             if id(v) not in cache:
                 t = v.get(key)
-                check_finite(t, key, str(v.path))
+                if not isinstance(v, _CachedSource):  # a cache checks once, when it loads
+                    check_finite(t, key, str(v.path))
                 cache[id(v)] = t.float()
             out.append(cache[id(v)])
         return out
@@ -143,7 +161,23 @@ def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource],
         d = delta.fn(key, read(key))
         return d.mul_(scale) if d is not None and scale != 1.0 else d
 
-    return EditPlan(anchor_keys, selected, delta_of, scale, stats)
+    def add_to(key: str, target: torch.Tensor) -> bool:
+        if key not in sel:
+            return False
+        if delta.weights is None:
+            d = delta_of(key)
+            if d is not None:
+                target.add_(d.to(target.device))
+            return d is not None
+        # linear operators: target += w_j * tau_j, fused, without materializing the delta
+        changed = False
+        for tau, w in zip(read(key), delta.weights):
+            if tau is not None and w != 0:
+                target.add_(tau.to(target.device), alpha=float(w * scale))
+                changed = True
+        return changed
+
+    return EditPlan(anchor_keys, selected, delta_of, add_to, scale, stats)
 
 
 def _rel_norm_scale(spec, selected, read, delta, ref: TensorSource, stats: dict) -> float:
@@ -172,11 +206,12 @@ def _out_dtype(spec: EditSpec, anchor_dtype: torch.dtype) -> torch.dtype:
     return _DTYPES[spec.dtype]
 
 
-def _edited(anchor_t: torch.Tensor, d: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor:
-    if d is None:
+def _edited(plan: EditPlan, key: str, anchor_t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    if key not in plan.selected_set:
         return anchor_t.to(dtype)
-    base = anchor_t if anchor_t.dtype == torch.float32 else anchor_t.float()
-    return base.add_(d).to(dtype)  # anchor tensors from a source are fresh copies
+    work = anchor_t.float()  # float32 arithmetic; a float32 tensor from a source is a fresh copy
+    plan.add_to(key, work)
+    return work.to(dtype)
 
 
 def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component_map=None) -> Path:
@@ -200,7 +235,7 @@ def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component
         for key, _shape, dtype in entries:
             t = anchor.get(key)
             check_finite(t, key, str(anchor.path))
-            w.write(key, _edited(t, plan.delta(key), dtype))
+            w.write(key, _edited(plan, key, t, dtype))
     inputs = file_hashes([anchor, *sources.values()])
     write_json_atomic(manifest_path(out), build_manifest(spec.op, inputs, _manifest_params(spec, plan)))
     return out
@@ -275,13 +310,20 @@ def apply_inplace(
         with torch.no_grad():
             for key in touched:
                 w = weights[key]
-                d = plan.delta(key)
-                if d is None and spec.anchor_kind != "base":
-                    continue
-                src = anchor.get(key) if spec.anchor_kind == "base" else w.detach()
-                new = (src.float() + (d.to(w.device) if d is not None else 0.0)).to(w.dtype)
                 originals[key] = w.detach().clone()
-                w.copy_(new)
+                if spec.anchor_kind == "base":
+                    work = anchor.get(key).to(w.device, torch.float32, copy=True)
+                    plan.add_to(key, work)
+                    w.copy_(work)
+                elif w.dtype == torch.float32:
+                    if not plan.add_to(key, w.detach()):  # fused, in place
+                        del originals[key]
+                else:
+                    work = w.detach().float()
+                    if plan.add_to(key, work):
+                        w.copy_(work)  # rounds to the resident dtype
+                    else:
+                        del originals[key]
     except BaseException:
         InPlaceEdit(weights, originals, plan).revert()
         raise

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from tvaudit.vectors.hashing import file_hashes
 from tvaudit.vectors.writer import (
-    file_hashes,
     StreamingSafetensorsWriter,
     build_manifest,
     check_writable,

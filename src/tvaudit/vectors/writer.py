@@ -10,7 +10,6 @@ edit leaves no partial file behind.
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import json
 import os
 import tempfile
@@ -149,20 +148,6 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-def file_hashes(sources) -> dict[str, str]:
-    """sha256 of every file the given tensor sources read, keyed by path."""
-    out: dict[str, str] = {}
-    for src in sources:
-        for f in src.files():
-            if str(f) not in out:
-                h = hashlib.sha256()
-                with open(f, "rb") as fh:
-                    for block in iter(lambda: fh.read(1 << 22), b""):
-                        h.update(block)
-                out[str(f)] = h.hexdigest()
-    return out
 
 
 def build_manifest(operator: str, inputs: dict[str, str], params: dict[str, Any]) -> dict[str, Any]:
