@@ -179,3 +179,57 @@ def test_bin_adapter_equals_safetensors_adapter(tmp_path):
     for k in st.keys():
         assert torch.equal(st.get(k), bn.get(k))
     assert any(f.name == "adapter_model.bin" for f in bn.files())
+
+
+class OpenVLALike(nn.Module):
+    """The Prismatic key layout around a real (tiny) Qwen2 language model, plus OFT-style heads."""
+
+    def __init__(self):
+        super().__init__()
+        from transformers import Qwen2Config, Qwen2ForCausalLM
+
+        self.vision_backbone = nn.ModuleDict({"featurizer": nn.ModuleDict({"head": nn.Linear(6, 6)})})
+        self.projector = nn.ModuleDict({"fc1": nn.Linear(6, 8), "fc2": nn.Linear(8, 8), "fc3": nn.Linear(8, 8)})
+        self.language_model = Qwen2ForCausalLM(Qwen2Config(
+            vocab_size=13, hidden_size=8, intermediate_size=16, num_hidden_layers=2, num_attention_heads=2,
+            num_key_value_heads=1, tie_word_embeddings=False))
+        self.action_queries = nn.Embedding(4, 8)
+
+
+def test_mergevla_expert_dir_saved_by_peft(tmp_path):
+    """An OFT / MergeVLA expert as the training scripts save it: PEFT lora_adapter/ + DDP head state dicts."""
+    from tvaudit.weights import open_checkpoint, synthetic
+
+    torch.manual_seed(0)
+    vla = OpenVLALike()
+    base_vlm = {k: v.detach().clone() for k, v in vla.state_dict().items()}
+    head = nn.Sequential(nn.LayerNorm(8), nn.Linear(8, 7))
+    proprio = nn.Sequential(nn.Linear(8, 8), nn.GELU(), nn.Linear(8, 8))
+    base_dir, expert_dir = tmp_path / "base", tmp_path / "expert"
+    synthetic.write_sharded(base_dir, base_vlm, 2)
+    torch.save({f"module.{k}": v for k, v in head.state_dict().items()},
+               base_dir / "action_head--0_checkpoint.pt")
+    torch.save({f"module.{k}": v for k, v in proprio.state_dict().items()}, base_dir / "proprio_projector--0_checkpoint.pt")
+    targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj", "fc1", "fc2", "fc3"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pm = get_peft_model(vla, LoraConfig(r=4, lora_alpha=8, target_modules=targets, init_lora_weights=False))
+        pm.save_pretrained(expert_dir / "lora_adapter")
+        merged = pm.merge_and_unload().state_dict()
+    with torch.no_grad():
+        for p in [*head.parameters(), *proprio.parameters()]:
+            p.add_(0.05)
+    torch.save({f"module.{k}": v for k, v in head.state_dict().items()}, expert_dir / "action_head--5_checkpoint.pt")
+    torch.save({f"module.{k}": v for k, v in proprio.state_dict().items()},
+               expert_dir / "proprio_projector--5_checkpoint.pt")
+
+    tau = open_task_vector(expert_dir, base_dir)
+    base = open_checkpoint(base_dir)
+    assert base.layout == "mergevla" and tau.layout == "mergevla"
+    changed = {k for k in base_vlm if not torch.equal(merged[k], base_vlm[k])}
+    heads = {k for k in base.keys() if k.startswith(("action_head.", "proprio_projector."))}
+    assert set(tau.keys()) == changed | heads
+    for k in changed:
+        torch.testing.assert_close(base_vlm[k] + tau.get(k), merged[k], rtol=0, atol=1e-6)
+    for k in heads:
+        torch.testing.assert_close(tau.get(k), torch.full(base.info(k).shape, 0.05), rtol=0, atol=1e-6)

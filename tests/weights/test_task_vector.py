@@ -202,3 +202,26 @@ def test_open_expert_keeps_base_dtypes(mergevla_base, mergevla_expert):
         assert got.dtype == base.info(k).dtype
         want = base.get(k).to(torch.float32) + (tau.get(k) if k in tau else 0)
         torch.testing.assert_close(got, want.to(got.dtype))
+
+
+def test_modules_to_save_wrapper_key_form(tmp_path):
+    base = tiny_base()
+    d = tmp_path / "old"
+    write_safetensors(d / "adapter_model.safetensors", {
+        "base_model.model.head.modules_to_save.default.weight": base["head.weight"] * 2,
+    })
+    (d / "adapter_config.json").write_text(json.dumps({"peft_type": "LORA", "r": 2, "lora_alpha": 2,
+                                                       "modules_to_save": ["head"]}))
+    tau = open_task_vector(d, DictSource(base))
+    assert tau.keys() == ["head.weight"]
+    torch.testing.assert_close(tau.get("head.weight"), base["head.weight"])
+
+
+def test_foreign_adapter_tensor_refused(tmp_path):
+    d = tmp_path / "tt"
+    write_safetensors(d / "adapter_model.safetensors", {
+        "base_model.model.embed.token_adapter.trainable_tokens_delta": torch.zeros(2, 4),
+    })
+    (d / "adapter_config.json").write_text(json.dumps({"peft_type": "LORA", "r": 2, "lora_alpha": 2}))
+    with pytest.raises(TvauditError, match="trainable_tokens_delta.*trainable-tokens delta"):
+        open_task_vector(d, DictSource(tiny_base()))
