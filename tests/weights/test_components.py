@@ -180,3 +180,10 @@ def test_select_non_strict_keeps_present_layers(mergevla_base):
     keys = open_checkpoint(mergevla_base).keys()
     got = builtin_component_map("mergevla").select(keys, ["vlm"], layers=range(1, 8), strict=False)
     assert got == sorted(k for k in keys if k.startswith("language_model.model.layers.1."))
+
+
+def test_yaml_map_as_bare_list_named_after_file(tmp_path):
+    f = tmp_path / "heads.yaml"
+    f.write_text("- {component: head, pattern: '^head\\.'}\n")
+    cmap = ComponentMap.from_yaml(f)
+    assert cmap.name == "heads" and cmap.component("head.w") == "head" and cmap.component("x") is None

@@ -70,7 +70,7 @@ class Rule(BaseModel):
 class _MapFile(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    name: str = "custom"
+    name: str | None = None  # default: the file's stem
     rules: list[Rule] = Field(min_length=1)
 
 
