@@ -245,3 +245,13 @@ def test_fp8_and_unsigned_dtypes_read(tmp_path):
     assert src.info("f8").dtype == torch.float8_e4m3fn
     assert torch.equal(src.get("f8").view(torch.uint8), t["f8"].view(torch.uint8))
     assert torch.equal(src.get("u16").to(torch.int32), t["u16"].to(torch.int32))
+
+
+def test_file_truncated_after_opening(tmp_path):
+    t = tensors()
+    f = write_safetensors(tmp_path / "m.safetensors", t)
+    src = open_checkpoint(f)
+    f.write_bytes(f.read_bytes()[:-4])
+    last = max(src.keys(), key=lambda k: src._offsets[k][1])
+    with pytest.raises(TvauditError, match=f"truncated while reading '{last}'"):
+        src.get(last)

@@ -145,10 +145,15 @@ class SafetensorsFile(TensorSource):
             raise TvauditError(
                 f"{self.path}: corrupt safetensors header: {key!r} has {end - start} bytes for shape {info.shape}"
             )
-        with open(self.path, "rb") as fh:
+        view, done = memoryview(buf).cast("B"), 0
+        # Unbuffered reads land directly in the tensor; one read() returns at most ~2 GiB, so loop.
+        with open(self.path, "rb", buffering=0) as fh:
             fh.seek(self._data_start + start)
-            if fh.readinto(buf) != buf.nbytes:
-                raise TvauditError(f"{self.path}: truncated while reading {key!r}; re-download or rebuild it")
+            while done < len(view):
+                n = fh.readinto(view[done:])
+                if not n:
+                    raise TvauditError(f"{self.path}: truncated while reading {key!r}; re-download or rebuild it")
+                done += n
         return tensor
 
     def files(self) -> list[Path]:
