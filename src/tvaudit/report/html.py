@@ -7,8 +7,18 @@ import html
 import json
 from collections.abc import Mapping
 
-from tvaudit.report.tables import Summary, Table, aggregates, collapse_table, heldout_rows, matrix_table, \
-    paired_table, probes_table, sensitivity_table, unit_table
+from tvaudit.report.tables import (
+    Summary,
+    Table,
+    aggregates,
+    collapse_table,
+    heldout_rows,
+    matrix_table,
+    paired_table,
+    probes_table,
+    sensitivity_table,
+    unit_table,
+)
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;max-width:1200px;

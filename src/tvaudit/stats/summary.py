@@ -8,8 +8,15 @@ from tvaudit.stats.cells import Cell, validate_cells
 from tvaudit.stats.inference import benjamini_hochberg, fisher_cells, paired_row_tests
 from tvaudit.stats.intervals import success_rate, wilson_interval
 from tvaudit.stats.retention import control_metrics, relative_drop, selectivity, target_effect
-from tvaudit.stats.taxonomy import GLOBAL_COLLAPSE, RESISTANT, SEPARATION, Thresholds, classify, regime_counts, \
-    sensitivity_table
+from tvaudit.stats.taxonomy import (
+    GLOBAL_COLLAPSE,
+    RESISTANT,
+    SEPARATION,
+    Thresholds,
+    classify,
+    regime_counts,
+    sensitivity_table,
+)
 
 SCHEMA = "tvaudit.summary/1"
 UNITS = {
