@@ -178,3 +178,43 @@ class RemotePolicy(EditablePolicy):
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._lock = threading.Lock()
+
+
+def served_runtime(url: str, suite: str, backend: str = "libero", timeout: float = 120.0,
+                   backend_kwargs: Mapping[str, Any] | None = None):
+    """Runtime factory for audit plans whose policy is served: an env backend plus a RemotePolicy.
+
+    Use it as the plan's `runtime: {factory: tvaudit.policies.client:served_runtime, kwargs: {url, suite},
+    edit_applier: tvaudit.policies.client:apply_edit}`. The policy identity (part of every condition id)
+    is the checkpoint hash the server reports; the images the backend renders must match the policy's inputs.
+    """
+    from tvaudit.rollout.runtime import Runtime
+
+    policy = RemotePolicy(url, timeout=timeout)
+    identity = policy.metadata.get("identity")
+    if not identity:
+        raise TvauditError(f"the policy server at {policy.url} reports no checkpoint identity; start it with "
+                           "`tvaudit serve`, which hashes the checkpoint")
+    if backend == "libero":
+        from tvaudit.envs.libero import LiberoBackend
+
+        env_backend = LiberoBackend(**dict(backend_kwargs or {}))
+    else:
+        from tvaudit.audit.runtimes import make_backend
+
+        if backend_kwargs:
+            raise TvauditError(f"backend_kwargs are only understood for the libero backend, not {backend!r}")
+        env_backend = make_backend(backend)
+    _check_inputs(policy, env_backend)
+    return Runtime(env_backend, env_backend.suite(suite), policy, str(identity))
+
+
+def _check_inputs(policy: RemotePolicy, env_backend: Any) -> None:
+    """Fail before any rollout when the backend's images do not have the size the policy reads."""
+    size = getattr(env_backend, "image_size", None)
+    if policy.obs_spec is None or size is None:
+        return
+    for key, spec in policy.obs_spec.items():
+        if len(spec.shape) == 3 and spec.shape[:2] != (size, size):
+            raise TvauditError(f"the served policy reads {key!r} at {spec.shape[:2]}, the {env_backend.name} backend "
+                               f"renders {size}x{size}; set backend_kwargs.image_size: {spec.shape[0]}")
