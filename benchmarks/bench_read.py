@@ -6,9 +6,10 @@ memory map) and with that path plus clone() (what a caller that modifies the
 tensor needs, since one handle hands out the same memory twice). Each method
 runs in a fresh child process after a warm-up read (warm page cache) and
 reports wall time and its own peak RSS (ru_maxrss); every tensor is touched
-(summed) so lazy mapping cannot skip work.
+(summed) so lazy mapping cannot skip work. Methods run interleaved, --repeat
+times each; the median run is reported.
 
-    python benchmarks/bench_read.py --gib 1
+    python benchmarks/bench_read.py --gib 1 --repeat 3
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ def make(file: str, gib: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--gib", type=float, default=1.0, help="file size in GiB (fp32)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per method; the median is reported")
     ap.add_argument("--child", nargs=2, metavar=("METHOD", "FILE"))
     args = ap.parse_args()
     if args.child:
@@ -81,8 +83,12 @@ def main() -> None:
         subprocess.run([sys.executable, __file__, "--gib", str(args.gib), "--child", "make", str(file)], check=True)
         size = file.stat().st_size
         base = _run("tvaudit", file)  # warm-up: page cache
-        results = {m: _run(m, file) for m in METHODS}
-    print(f"file {size / 2**30:.2f} GiB, tensors of {base['largest'] / 2**20:.0f} MiB")
+        runs = {m: [] for m in METHODS}
+        for _ in range(args.repeat):  # interleaved, so load from other jobs hits every method alike
+            for m in METHODS:
+                runs[m].append(_run(m, file))
+        results = {m: sorted(r, key=lambda x: x["wall_s"])[len(r) // 2] for m, r in runs.items()}  # median
+    print(f"file {size / 2**30:.2f} GiB, tensors of {base['largest'] / 2**20:.0f} MiB, median of {args.repeat} runs")
     ref = results["tvaudit"]
     for m, r in results.items():
         print(

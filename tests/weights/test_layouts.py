@@ -255,3 +255,29 @@ def test_file_truncated_after_opening(tmp_path):
     last = max(src.keys(), key=lambda k: src._offsets[k][1])
     with pytest.raises(TvauditError, match=f"truncated while reading '{last}'"):
         src.get(last)
+
+
+def test_read_into_reuses_buffer(tmp_path):
+    t = tensors()
+    src = open_checkpoint(write_safetensors(tmp_path / "m.safetensors", t))
+    pt = open_checkpoint(write_pt(tmp_path / "m.pt", t))
+    for s in (src, pt):
+        buf = torch.empty(4, 3)
+        ptr = buf.data_ptr()
+        got = s.read_into("a.weight", buf)
+        assert got.data_ptr() == ptr and torch.equal(buf, t["a.weight"])
+        with pytest.raises(TvauditError, match=r"read_into\('a.weight'\) needs a contiguous torch.float32 tensor of shape \(4, 3\)"):
+            s.read_into("a.weight", torch.empty(3, 4))
+        with pytest.raises(TvauditError, match="not contiguous"):
+            s.read_into("a.weight", torch.empty(3, 4).T)
+
+
+def test_read_into_sharded_and_mergevla(tmp_path):
+    t = tensors()
+    sharded = open_checkpoint(write_sharded(tmp_path / "s", t, 2))
+    buf = torch.empty(2, 2, dtype=torch.float16)
+    assert torch.equal(sharded.read_into("b.weight", buf), t["b.weight"])
+    m = open_checkpoint(synthetic.write_mergevla_base(tmp_path / "m"))
+    for k in ("projector.fc1.weight", "action_head.model.fc1.weight"):
+        buf = torch.empty(m.info(k).shape, dtype=m.info(k).dtype)
+        assert torch.equal(m.read_into(k, buf), m.get(k))

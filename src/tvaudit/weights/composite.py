@@ -38,14 +38,20 @@ class PrefixedSource(TensorSource):
         return part.info(inner)
 
     def get(self, key: str) -> torch.Tensor:
+        return self._part(key).get(self._where[key][1])
+
+    def read_into(self, key: str, out: torch.Tensor) -> torch.Tensor:
+        return self._part(key).read_into(self._where[key][1], out)
+
+    def _part(self, key: str) -> TensorSource:
         if key not in self._where:
             raise self._missing(key)
-        part, inner = self._where[key]
+        part = self._where[key][0]
         if isinstance(part, PtFile) and part is not self._resident:
             if self._resident is not None:
                 self._resident.release()
             self._resident = part
-        return part.get(inner)
+        return part
 
     def files(self) -> list[Path]:
         return [f for _, part in self.parts for f in part.files()]

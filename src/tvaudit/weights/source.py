@@ -61,6 +61,15 @@ class TensorSource(ABC):
     def __contains__(self, key: str) -> bool:
         return key in set(self.keys())
 
+    def read_into(self, key: str, out: torch.Tensor) -> torch.Tensor:
+        """Load tensor `key` into `out` (contiguous, same shape and dtype) and return it.
+
+        Loops that process many tensors can reuse one buffer instead of faulting in
+        fresh memory per tensor; readers that can, read straight into it.
+        """
+        _check_out(self.path, key, self.info(key), out)
+        return out.copy_(self.get(key))
+
     def sha256(self) -> str:
         """Content hash over the backing files, in a stable order."""
         h = hashlib.sha256()
@@ -73,6 +82,14 @@ class TensorSource(ABC):
 
     def _missing(self, key: str) -> TvauditError:
         return TvauditError(f"{self.path}: no tensor named {key!r}")
+
+
+def _check_out(path: Path, key: str, info: TensorInfo, out: torch.Tensor) -> None:
+    if tuple(out.shape) != tuple(info.shape) or out.dtype != info.dtype or not out.is_contiguous():
+        raise TvauditError(
+            f"{path}: read_into({key!r}) needs a contiguous {info.dtype} tensor of shape {info.shape}, "
+            f"got {out.dtype} {tuple(out.shape)}{'' if out.is_contiguous() else ' (not contiguous)'}"
+        )
 
 
 def read_safetensors_header(path: Path) -> dict:
@@ -134,13 +151,16 @@ class SafetensorsFile(TensorSource):
             raise self._missing(key) from None
 
     def get(self, key: str) -> torch.Tensor:
-        if key not in self._info:
-            raise self._missing(key)
-        info, (start, end) = self._info[key], self._offsets[key]
-        tensor = torch.empty(info.shape, dtype=info.dtype)
-        if tensor.numel() == 0:
-            return tensor
-        buf = tensor.reshape(-1).view(torch.uint8).numpy()
+        info = self.info(key)
+        return self.read_into(key, torch.empty(info.shape, dtype=info.dtype))
+
+    def read_into(self, key: str, out: torch.Tensor) -> torch.Tensor:
+        info = self.info(key)
+        _check_out(self.path, key, info, out)
+        start, end = self._offsets[key]
+        if out.numel() == 0:
+            return out
+        buf = out.reshape(-1).view(torch.uint8).numpy()
         if buf.nbytes != end - start:
             raise TvauditError(
                 f"{self.path}: corrupt safetensors header: {key!r} has {end - start} bytes for shape {info.shape}"
@@ -154,7 +174,7 @@ class SafetensorsFile(TensorSource):
                 if not n:
                     raise TvauditError(f"{self.path}: truncated while reading {key!r}; re-download or rebuild it")
                 done += n
-        return tensor
+        return out
 
     def files(self) -> list[Path]:
         return [self.path]
@@ -196,6 +216,11 @@ class ShardedSafetensors(TensorSource):
         if key not in self._where:
             raise self._missing(key)
         return self._where[key].get(key)
+
+    def read_into(self, key: str, out: torch.Tensor) -> torch.Tensor:
+        if key not in self._where:
+            raise self._missing(key)
+        return self._where[key].read_into(key, out)
 
     def files(self) -> list[Path]:
         return [self.path / self._index_name, *(s.path for s in self._shards.values())]
