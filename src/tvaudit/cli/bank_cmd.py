@@ -1,7 +1,111 @@
-"""CLI commands of this area (filled in by its owner)."""
+"""`tvaudit bank build | eval | info`: the embedded model bank."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
+from rich.console import Console
+from rich.table import Table
+
+from tvaudit.errors import TvauditError
+
+bank_app = typer.Typer(help="Build, evaluate and inspect the embedded Meta-World model bank.", no_args_is_help=True)
+
+SuiteOpt = Annotated[str, typer.Option("--suite", help="Evaluated suite: mt10 or button.")]
+HeadOpt = Annotated[str, typer.Option("--head", help="Action head: l1, discrete or flow.")]
+GoalOpt = Annotated[str, typer.Option("--goal", help="theta_goal: multitask (fine-tune) or merged (base + sum of tau_i).")]
+TinyOpt = Annotated[bool, typer.Option("--tiny", help="The tiny bank (seconds to build; for tests and demos).")]
+DirOpt = Annotated[Optional[Path], typer.Option("--bank-dir", help="Use the bank in this directory instead.")]
+
+
+def _config(suite: str, head: str, goal: str, tiny: bool):
+    from tvaudit.bank import BankConfig, resolve_config
+
+    if head not in ("l1", "discrete", "flow"):
+        raise TvauditError(f"--head {head!r}: choose l1, discrete or flow")
+    if goal not in ("multitask", "merged"):
+        raise TvauditError(f"--goal {goal!r}: choose multitask or merged")
+    return resolve_config(config=BankConfig.tiny(suite, head, goal) if tiny else BankConfig(suite=suite, goal=goal),
+                          head=head)
+
+
+def _bank(suite: str, head: str, goal: str, tiny: bool, bank_dir: Path | None):
+    from tvaudit.bank import load_bank, open_bank
+
+    return open_bank(bank_dir) if bank_dir is not None else load_bank(config=_config(suite, head, goal, tiny))
+
+
+def build(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", tiny: TinyOpt = False,
+          force: Annotated[bool, typer.Option("--force", help="Rebuild even if the bank is cached.")] = False) -> None:
+    """Build theta_base, the LoRA experts, their task vectors and theta_goal (cached: a rebuild is a no-op)."""
+    from tvaudit.bank import build_bank
+
+    console = Console(stderr=True)
+    bank = build_bank(config=_config(suite, head, goal, tiny), force=force, log=lambda m: console.print(m, highlight=False))
+    console.print(f"bank ready ({bank.manifest['timing_s'].get('total', 0):.0f}s to build): {bank.root}", highlight=False)
+    typer.echo(str(bank.root))
+
+
+def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", tiny: TinyOpt = False,
+             bank_dir: DirOpt = None,
+             indices: Annotated[str, typer.Option("--indices", help="Init indices a-b (inclusive); default the selection split.")] = "0-19",
+             json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the rows as JSON here.")] = None) -> None:
+    """No-edit success table with 95% Wilson intervals: goal and base on every skill, each expert on its own."""
+    from tvaudit.bank import evaluate_bank
+
+    try:
+        lo, hi = (int(x) for x in indices.split("-"))
+    except ValueError:
+        raise TvauditError(f"--indices {indices!r}: give a range like 0-19") from None
+    if lo < 0 or hi < lo:
+        raise TvauditError(f"--indices {indices!r}: need 0 <= a <= b")
+    if json_out is not None and json_out.exists():
+        raise TvauditError(f"{json_out} already exists; remove it or choose another --json path")
+    bank = _bank(suite, head, goal, tiny, bank_dir)
+    console = Console()
+    rows = evaluate_bank(bank, range(lo, hi + 1), log=lambda m: Console(stderr=True).print(m, highlight=False))
+    table = Table(title=f"{bank.root.name}: no-edit success, init indices {lo}-{hi}, max {rows[0].max_steps} steps", title_justify="left")
+    for col in ("skill", "goal", "base", "expert (own skill)"):
+        table.add_column(col, justify="left" if col == "skill" else "right")
+    by = {(r.model, r.skill): r for r in rows}
+    for skill in bank.skills:
+        cells = []
+        for model in ("goal", "base", "expert"):
+            r = by.get((model, skill))
+            cells.append("-" if r is None else f"{r.successes}/{r.trials}  {100 * r.rate:.0f}% [{100 * r.ci_low:.0f}, {100 * r.ci_high:.0f}]")
+        table.add_row(skill, *cells)
+    means = [f"{100 * sum(r.rate for r in rows if r.model == m) / max(1, sum(r.model == m for r in rows)):.1f}%" for m in ("goal", "base", "expert")]
+    table.add_row("[bold]mean[/]", *means)
+    console.print(table)
+    if json_out is not None:
+        json_out.write_text(json.dumps([{**r.__dict__, "rate": r.rate} for r in rows], indent=1))
+
+
+def info(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", tiny: TinyOpt = False,
+         bank_dir: DirOpt = None) -> None:
+    """Where the bank is, what it holds, how it was built."""
+    bank = _bank(suite, head, goal, tiny, bank_dir)
+    m = bank.manifest
+    console = Console()
+    console.print(f"[bold]{bank.root}[/]", highlight=False)
+    console.print(f"suite {bank.config.suite} ({len(bank.skills)} skills, max {m['max_steps']} steps), head {bank.config.policy.head}, "
+                  f"goal {bank.config.goal}, init seed {m['seeds']['init_seed']}, seed {m['seeds']['seed']}", highlight=False)
+    console.print(f"base:  {bank.base}\ngoal:  {bank.goal}", highlight=False)
+    table = Table("skill", "expert (PEFT adapter)", "tau_i", "DAgger rollout success", title_justify="left")
+    for skill in bank.skills:
+        rates = m["dagger_success"].get(f"expert/{skill}", [])
+        table.add_row(skill, str(bank.experts[skill].relative_to(bank.root)), str(bank.vectors[skill].relative_to(bank.root)),
+                      " -> ".join(f"{r[skill]:.2f}" for r in rates))
+    console.print(table)
+    console.print("build time: " + ", ".join(f"{k} {v:.0f}s" for k, v in m["timing_s"].items() if "/" not in k), highlight=False)
+    console.print("versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()), highlight=False)
 
 
 def register(app: typer.Typer) -> None:
-    """Add this area's commands to the main app."""
+    bank_app.command("build")(build)
+    bank_app.command("eval")(evaluate)
+    bank_app.command("info")(info)
+    app.add_typer(bank_app, name="bank")
