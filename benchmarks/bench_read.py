@@ -1,7 +1,7 @@
 """Benchmark: reading every tensor of a large safetensors file, one tensor at a time.
 
 Compares tvaudit's SafetensorsFile.get (reads each tensor's bytes into fresh
-memory) with the safetensors library's lazy path (safe_open + get_tensor, a
+memory) and SafetensorsFile.read_into (into one reused buffer) with the safetensors library's lazy path (safe_open + get_tensor, a
 memory map) and with that path plus clone() (what a caller that modifies the
 tensor needs, since one handle hands out the same memory twice). Each method
 runs in a fresh child process after a warm-up read (warm page cache) and
@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-METHODS = ("tvaudit", "safe_open", "safe_open_clone")
+METHODS = ("tvaudit", "tvaudit_read_into", "safe_open", "safe_open_clone")
 
 
 def child(method: str, file: str) -> None:
@@ -31,12 +31,18 @@ def child(method: str, file: str) -> None:
 
     start = time.perf_counter()
     largest = 0
-    if method == "tvaudit":
+    if method.startswith("tvaudit"):
         from tvaudit.weights import SafetensorsFile
 
         src = SafetensorsFile(file)
+        buffers: dict = {}  # read_into: one reused buffer per (shape, dtype)
         for k in src.keys():
-            t = src.get(k)
+            if method == "tvaudit":
+                t = src.get(k)
+            else:
+                info = src.info(k)
+                spec = (info.shape, info.dtype)
+                t = src.read_into(k, buffers.setdefault(spec, torch.empty(info.shape, dtype=info.dtype)))
             largest = max(largest, t.numel() * t.element_size())
             t.sum()
             del t
@@ -92,7 +98,7 @@ def main() -> None:
     ref = results["tvaudit"]
     for m, r in results.items():
         print(
-            f"{m:16s} wall {r['wall_s']:6.2f} s ({r['wall_s'] / ref['wall_s']:.2f}x tvaudit)  "
+            f"{m:18s} wall {r['wall_s']:6.2f} s ({r['wall_s'] / ref['wall_s']:.2f}x tvaudit)  "
             f"peak RSS {r['peak_rss'] / 2**20:7.0f} MiB ({r['peak_rss'] / ref['peak_rss']:.2f}x tvaudit)"
         )
 
