@@ -225,3 +225,17 @@ def test_foreign_adapter_tensor_refused(tmp_path):
     (d / "adapter_config.json").write_text(json.dumps({"peft_type": "LORA", "r": 2, "lora_alpha": 2}))
     with pytest.raises(TvauditError, match="trainable_tokens_delta.*trainable-tokens delta"):
         open_task_vector(d, DictSource(tiny_base()))
+
+
+def test_task_vector_files_and_hash(tmp_path):
+    base = tiny_base()
+    d, _, _ = peft_expert(tmp_path, base)
+    b = write_safetensors(tmp_path / "base.safetensors", base)
+    tau = open_task_vector(d, b)
+    names = [f.name for f in tau.files()]
+    assert sorted(names) == ["adapter_config.json", "adapter_model.safetensors", "base.safetensors"]
+    assert tau.sha256() == open_task_vector(d, b).sha256()
+    cfg = json.loads((d / "adapter_config.json").read_text())
+    cfg["lora_alpha"] = 5
+    (d / "adapter_config.json").write_text(json.dumps(cfg))
+    assert open_task_vector(d, b).sha256() != tau.sha256()  # the scale is part of the input

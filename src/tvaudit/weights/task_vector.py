@@ -70,7 +70,8 @@ class TaskVectorSource(TensorSource):
         return tau
 
     def files(self) -> list[Path]:
-        return [*(f for p in [*self.parts_full, *self.parts_delta] for f in p.files()), *self.base.files()]
+        parts = [*self.parts_full, *self.parts_delta, self.base]
+        return list(dict.fromkeys(f for p in parts for f in p.files()))  # an adapter is both a full and a delta part
 
     def __contains__(self, key: str) -> bool:
         return key in self._full or key in self._deltas
