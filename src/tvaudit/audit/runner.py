@@ -23,6 +23,7 @@ they are left out of every cell and listed under `errors`.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
 import json
 import os
@@ -88,7 +89,7 @@ class Audit:
 
     def __init__(self, plan: AuditPlan, run_dir: str | Path, executor: str = "local", workers: int | None = None,
                  address: str | None = None, on_progress: Callable[[str, Progress], None] | None = None,
-                 report: bool = True):
+                 report: bool = True, log: Callable[[str], None] | None = None, torch_threads: int | None = None):
         self.plan = plan
         self.run_dir = Path(run_dir)
         self.executor_kind = executor
@@ -96,11 +97,14 @@ class Audit:
         self.address = address
         self.on_progress = on_progress
         self.report = report
+        self.log = log
+        self.torch_threads = torch_threads
 
     # validation ---------------------------------------------------------------
     def _validate(self, src: Sources, runtime: Runtime) -> list[str]:
         suite = runtime.suite
-        skills = list(self.plan.skills) if self.plan.skills is not None else suite.names
+        default = src.skills if src.skills is not None else suite.names
+        skills = list(self.plan.skills) if self.plan.skills is not None else list(default)
         unknown = [s for s in skills if s not in suite.names]
         if unknown:
             raise TvauditError(f"plan `skills`: unknown skill {unknown[0]!r} in suite {suite.name!r}; "
@@ -193,7 +197,10 @@ class Audit:
     # the run ------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
         plan = self.plan
-        self.src = resolve_sources(plan)
+        self.src = resolve_sources(plan, self.log)
+        if self.torch_threads is not None:
+            self.src = dataclasses.replace(
+                self.src, runtime=dataclasses.replace(self.src.runtime, torch_threads=self.torch_threads))
         for p in (self.src.goal, self.src.base):
             if p is not None and not Path(p).exists():
                 raise TvauditError(f"checkpoint not found: {p} (check the plan's `checkpoints:`)")
@@ -221,11 +228,11 @@ class Audit:
             with make_executor(self.executor_kind, self.src.runtime, store_path, self.workers, self.address,
                                resident=self.runtime) as ex:
                 self.executor = ex
-                self._roll("A: baseline, matrix, sweep targets, probes", phase_a)
+                self._roll("A matrix+sweep+probes", phase_a)
                 phase_b = self._sweep_control_items()
-                self._roll("B: sweep controls", phase_b)
+                self._roll("B sweep controls", phase_b)
                 phase_c = self._heldout_items() + self._collapse_items()
-                self._roll("C: held-out, collapse-k", phase_c)
+                self._roll("C held-out+collapse", phase_c)
             summary = self._write_outputs(started)
         finally:
             self.store.close()
@@ -449,6 +456,7 @@ class Audit:
             "conditions": self.labels,
             "executor": self.executor_kind,
             "workers": self.workers,
+            "torch_threads": self.torch_threads,
             "packages": package_versions(),
             "episodes_stored": self.store.count(),
             "started": started,

@@ -1,8 +1,7 @@
 """Runtime factories for audit plans: an env backend by name plus a resident policy.
 
 These are the `factory` of a RuntimeSpec, so each rollout worker calls one
-to build its own backend and theta_goal policy (a bank is built once, then read
-from the cache).
+to build its own backend and theta_goal policy (for a bank: its theta_goal file).
 """
 
 from __future__ import annotations
@@ -30,12 +29,3 @@ def checkpoint_runtime(backend: str, suite: str, goal: str, policy_seed: int = 0
     env_backend = make_backend(backend)
     policy = EmbeddedPolicy.from_checkpoint(Path(goal), seed=policy_seed)
     return Runtime(env_backend, env_backend.suite(suite), policy, f"sha256:{FileHasher()(Path(goal))}")
-
-
-def bank_runtime(backend: str, suite: str, config: str = "default", head: str | None = None,
-                 policy_seed: int = 0) -> Runtime:
-    """theta_goal of the embedded model bank (built and cached on first use)."""
-    from tvaudit.audit.sources import open_bank
-
-    bank = open_bank(suite, config, head)
-    return checkpoint_runtime(backend, suite, str(bank.goal), policy_seed)

@@ -16,6 +16,7 @@ class Sources:
     goal: Path | None
     base: Path | None
     vectors: dict[str, Path]
+    skills: list[str] | None = None  # the skills the source has vectors for, in suite order (a bank's)
 
     def vector(self, skill: str, where: str) -> Path:
         if skill not in self.vectors:
@@ -31,23 +32,22 @@ class Sources:
         return [p for p in (self.goal, self.base, *self.vectors.values()) if p is not None]
 
 
-def open_bank(suite: str, config: str = "default", head: str | None = None):
-    """The embedded benchmark's bank for `suite` (built on first use, cached in tvaudit.paths.cache_dir())."""
-    try:
-        from tvaudit.bank import BankConfig, build_bank
-    except ImportError as e:
-        raise TvauditError(f"the model bank (tvaudit.bank) is not available ({e})") from e
-    cfg = BankConfig.tiny() if config == "tiny" else BankConfig()
-    return build_bank(suite, head=head, config=cfg)
+def open_bank(suite: str, config: str = "default", head: str | None = None, log=None):
+    """The embedded benchmark's bank for `suite`: built on first use (minutes), then read from the cache."""
+    from tvaudit.bank import BankConfig, build_bank
+
+    cfg = BankConfig.tiny(suite=suite, head=head or "l1") if config == "tiny" else None
+    return build_bank(suite=suite, head=head, config=cfg, log=log)
 
 
-def resolve_sources(plan: AuditPlan) -> Sources:
+def resolve_sources(plan: AuditPlan, log=None) -> Sources:
+    """Files of the plan's source; a bank is built here (in the driver), so workers only load theta_goal."""
     if plan.bank is not None:
-        bank = open_bank(plan.suite, plan.bank.config, plan.bank.head)
-        runtime = RuntimeSpec("tvaudit.audit.runtimes:bank_runtime",
-                              {"backend": plan.backend, "suite": plan.suite, "config": plan.bank.config,
-                               "head": plan.bank.head})
-        return Sources(runtime, Path(bank.goal), Path(bank.base), {s: Path(p) for s, p in bank.vectors.items()})
+        bank = open_bank(plan.suite, plan.bank.config, plan.bank.head, log)
+        runtime = RuntimeSpec("tvaudit.audit.runtimes:checkpoint_runtime",
+                              {"backend": plan.backend, "suite": plan.suite, "goal": str(bank.goal)})
+        return Sources(runtime, Path(bank.goal), Path(bank.base), {s: Path(p) for s, p in bank.vectors.items()},
+                       list(bank.skills))
     ck = plan.checkpoints
     assert ck is not None  # the plan validator guarantees a source
     if plan.runtime is not None:

@@ -8,9 +8,12 @@ builds its runtime once and then receives only edit specs.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
+
+import torch
 
 from tvaudit.envs.base import EnvBackend, Suite
 from tvaudit.errors import TvauditError
@@ -40,11 +43,17 @@ def resolve(ref: str) -> Callable[..., Any]:
 
 @dataclass(frozen=True)
 class RuntimeSpec:
-    """factory(**kwargs) -> Runtime; edit_applier(weights, spec) -> a revertible in-place edit."""
+    """factory(**kwargs) -> Runtime; edit_applier(weights, spec) -> a revertible in-place edit.
+
+    torch_threads: torch intra-op threads while a worker runs episodes (None: leave torch's
+    setting). Small batched policies on a loaded machine run far faster with 1: idle torch
+    threads spin against the simulators for the same cores.
+    """
 
     factory: str
     kwargs: dict[str, Any] = field(default_factory=dict)
     edit_applier: str = DEFAULT_EDIT_APPLIER
+    torch_threads: int | None = None
 
     def build(self) -> Runtime:
         runtime = resolve(self.factory)(**self.kwargs)
@@ -54,3 +63,17 @@ class RuntimeSpec:
 
     def applier(self) -> Callable[[Any, Any], Any]:
         return resolve(self.edit_applier)
+
+
+@contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Set torch's intra-op thread count for the duration of the block, then restore it."""
+    if n is None:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from tvaudit.envs.base import ClosedLoopEnv
 from tvaudit.envs.lockstep import EpisodeOutcome, run_lockstep
 from tvaudit.rollout.conditions import Condition
-from tvaudit.rollout.runtime import Runtime, RuntimeSpec
+from tvaudit.rollout.runtime import Runtime, RuntimeSpec, torch_threads
 from tvaudit.rollout.store import EpisodeRecord
 
 MAX_ATTEMPTS = 2  # an env / physics error is retried once on a fresh env
@@ -37,6 +37,7 @@ Batch = tuple[WorkUnit, ...]  # units of one condition, run in one lockstep call
 class ResidentWorker:
     def __init__(self, spec: RuntimeSpec, env_cache_size: int = 256, runtime: Runtime | None = None):
         self.runtime: Runtime = runtime or spec.build()  # a prebuilt runtime: the in-process executor's
+        self._threads = spec.torch_threads
         self._apply = spec.applier()
         self._env_cache_size = env_cache_size
         self._envs: OrderedDict[tuple[str, int], ClosedLoopEnv] = OrderedDict()
@@ -88,6 +89,10 @@ class ResidentWorker:
         """
         if not batch:
             return []
+        with torch_threads(self._threads):
+            return self._run(batch, sink)
+
+    def _run(self, batch: Batch, sink: Callable[[EpisodeRecord], None] | None) -> list[EpisodeRecord]:
         condition = batch[0].condition
         assert all(u.condition.condition_id == condition.condition_id for u in batch), "a batch holds one condition"
         self._switch(condition)

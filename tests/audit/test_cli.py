@@ -1,0 +1,105 @@
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from audit.test_audit import plan_dict
+from tvaudit.rollout.store import ResultsStore
+
+TESTS_DIR = str(Path(__file__).resolve().parents[1])
+TVAUDIT = [sys.executable, "-c", "from tvaudit.cli import main; main()"]
+
+
+def cli(*args, check=True, **kw):
+    env = {**os.environ, "PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([*TVAUDIT, *map(str, args)], capture_output=True, text=True, env=env, timeout=300, **kw)
+    if check:
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
+
+
+def write_plan(tmp_path, **over) -> Path:
+    path = tmp_path / "plan.yaml"
+    path.write_text(yaml.safe_dump(plan_dict(tmp_path, **over), sort_keys=False))
+    return path
+
+
+def episodes(run):
+    with ResultsStore(run / "store.sqlite") as s:
+        return sorted((e.key, e.success, e.steps, e.error, e.attempt) for e in s.episodes())
+
+
+@pytest.mark.slow
+def test_audit_report_resume(tmp_path):
+    plan = write_plan(tmp_path, entries=[{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 1.0]},
+                                         {"kind": "heldout"}], trials=4, heldout_trials=2)
+    run = tmp_path / "run"
+    out = cli("audit", plan, "--run-dir", run, "--threads", "1")
+    assert "Minimum reporting unit" in out.stdout and "alpha*" in out.stdout
+    for f in ("store.sqlite", "cells.csv", "summary.json", "heldout.csv", "sweep.csv", "report.md", "index.html"):
+        assert (run / f).exists(), f
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["run"]["torch_threads"] == 1
+    with open(run / "cells.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == 4 + 16
+    before = episodes(run)
+    (run / "index.html").unlink()
+    cli("report", run)
+    assert (run / "index.html").exists()
+    cli("resume", run)
+    assert episodes(run) == before
+
+
+def test_bad_plan_exits_2_with_the_file_and_field(tmp_path):
+    plan = write_plan(tmp_path, trials=-2)
+    proc = cli("audit", plan, "--run-dir", tmp_path / "run", check=False)
+    assert proc.returncode == 2
+    assert "plan.yaml:" in proc.stderr and "`trials`" in proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_report_of_an_interrupted_run_says_resume(tmp_path):
+    ResultsStore(tmp_path / "store.sqlite").close()
+    proc = cli("report", tmp_path, check=False)
+    assert proc.returncode == 2 and "tvaudit resume" in proc.stderr
+
+
+@pytest.mark.slow
+def test_kill_9_mid_audit_then_resume_equals_uninterrupted(tmp_path):
+    goal_kwargs = {"step_sleep": 0.003}
+    d = plan_dict(tmp_path, entries=[{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.8]}], trials=6)
+    d["runtime"]["kwargs"].update(goal_kwargs)
+    d["batch_episodes"] = 4
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(yaml.safe_dump(d))
+    killed = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([*TVAUDIT, "audit", str(plan), "--run-dir", str(killed)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    n, deadline = 0, time.time() + 120
+    while time.time() < deadline and proc.poll() is None and n < 30:
+        time.sleep(0.1)
+        if (killed / "store.sqlite").exists():
+            try:
+                with ResultsStore(killed / "store.sqlite") as s:
+                    n = s.count()
+            except Exception:  # noqa: BLE001 - the store may be mid-creation
+                n = 0
+    assert proc.poll() is None, "the audit ended before the kill; raise step_sleep"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "cells.csv").exists()
+    cli("resume", killed)
+    clean = tmp_path / "clean"
+    cli("audit", plan, "--run-dir", clean)
+    assert episodes(killed) == episodes(clean)
+    assert (killed / "cells.csv").read_text() == (clean / "cells.csv").read_text()
+    s_k, s_c = (json.loads((r / "summary.json").read_text()) for r in (killed, clean))
+    assert s_k["rows"] == s_c["rows"] and s_k["sweep"] == s_c["sweep"]
