@@ -234,8 +234,9 @@ def test_task_vector_files_and_hash(tmp_path):
     tau = open_task_vector(d, b)
     names = [f.name for f in tau.files()]
     assert sorted(names) == ["adapter_config.json", "adapter_model.safetensors", "base.safetensors"]
-    assert tau.sha256() == open_task_vector(d, b).sha256()
+    before = tau.sha256()
+    assert before == open_task_vector(d, b).sha256()
     cfg = json.loads((d / "adapter_config.json").read_text())
     cfg["lora_alpha"] = 5
     (d / "adapter_config.json").write_text(json.dumps(cfg))
-    assert open_task_vector(d, b).sha256() != tau.sha256()  # the scale is part of the input
+    assert open_task_vector(d, b).sha256() != before  # the scale is part of the input
