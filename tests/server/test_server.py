@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import http.client
 import pickle
+import time
 
 import msgpack
 import numpy as np
@@ -186,3 +187,20 @@ def test_weights_layer_negation_over_the_server_is_exact(tmp_path):
         np.testing.assert_allclose(remote.predict(obs, INSTR), expected.predict(obs, INSTR), rtol=0, atol=1e-5)
         assert remote.clear_edit() is True
         assert remote.predict(obs, INSTR).tobytes() == before.tobytes()
+
+
+def test_one_worker_per_server_claims_and_leases():
+    from tvaudit.policies.client import claim_server
+
+    with PolicyServer(TinyPolicy(), lease_s=0.3) as s1, PolicyServer(TinyPolicy(), lease_s=60) as s2:
+        a = RemotePolicy(s1.url, timeout=5, claim=True)
+        with pytest.raises(TvauditError, match="claimed by another client"):
+            RemotePolicy(s1.url, timeout=5, claim=True)
+        b = claim_server([s1.url, s2.url], timeout=5)  # s1 is held by a: b takes s2
+        assert b.url == s2.url
+        with pytest.raises(TvauditError, match=r"no policy server could be claimed \(2 tried\)"):
+            claim_server([s1.url, s2.url], timeout=5)
+        a.predict(make_obs(3), INSTR)  # a's requests renew its claim; once idle past the lease it lapses
+        time.sleep(0.4)
+        assert RemotePolicy(s1.url, timeout=5, claim=True).owner is not None
+        RemotePolicy(s1.url, timeout=5).predict(make_obs(3), INSTR)  # unclaimed clients may still query

@@ -16,6 +16,7 @@ from __future__ import annotations
 import http.client
 import socket
 import threading
+import uuid
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 from urllib.parse import urlsplit
@@ -74,7 +75,7 @@ def apply_edit(weights: Any, spec: Any) -> Any:
 
 
 class RemotePolicy(EditablePolicy):
-    def __init__(self, url: str, timeout: float = 120.0):
+    def __init__(self, url: str, timeout: float = 120.0, claim: bool = False):
         parts = urlsplit(url if "://" in url else f"http://{url}")
         if parts.scheme != "http" or not parts.hostname:
             raise TvauditError(f"policy server url {url!r} must look like http://HOST:PORT")
@@ -83,6 +84,7 @@ class RemotePolicy(EditablePolicy):
         self.timeout = float(timeout)
         self._conn: http.client.HTTPConnection | None = None
         self._lock = threading.Lock()
+        self.owner: str | None = None
         info = self.health()
         self.name = info["policy"]
         self.chunk_size = int(info["chunk_size"])
@@ -91,6 +93,9 @@ class RemotePolicy(EditablePolicy):
         self.metadata = info["metadata"]
         # adopt the server's current edit, so that a reconnecting client sees what is applied
         self.edit_id: str | None = None if info["edit"] is None else info["edit"]["edit_id"]
+        if claim:  # reserve the server for this worker; every later request renews the claim
+            self.owner = uuid.uuid4().hex
+            self._call("/claim", {})
 
     # --- Policy ---
 
@@ -123,7 +128,7 @@ class RemotePolicy(EditablePolicy):
     # --- transport ---
 
     def _call(self, path: str, payload: Mapping[str, Any]) -> Any:
-        return self._request("POST", path, encode({"protocol": PROTOCOL_VERSION, **payload}))
+        return self._request("POST", path, encode({"protocol": PROTOCOL_VERSION, "owner": self.owner, **payload}))
 
     def _request(self, method: str, path: str, body: bytes | None) -> Any:
         with self._lock:
@@ -180,17 +185,19 @@ class RemotePolicy(EditablePolicy):
         self._lock = threading.Lock()
 
 
-def served_runtime(url: str, suite: str, backend: str = "libero", timeout: float = 120.0,
+def served_runtime(url: str | Sequence[str], suite: str, backend: str = "libero", timeout: float = 120.0,
                    backend_kwargs: Mapping[str, Any] | None = None):
     """Runtime factory for audit plans whose policy is served: an env backend plus a RemotePolicy.
 
     Use it as the plan's `runtime: {factory: tvaudit.policies.client:served_runtime, kwargs: {url, suite},
-    edit_applier: tvaudit.policies.client:apply_edit}`. The policy identity (part of every condition id)
-    is the checkpoint hash the server reports; the images the backend renders must match the policy's inputs.
+    edit_applier: tvaudit.policies.client:apply_edit}`. Each worker claims one server (edits are per server):
+    with a list of urls, a worker takes the first one no other worker holds. The policy identity (part of
+    every condition id) is the checkpoint hash the server reports; the images the backend renders must
+    match the policy's inputs.
     """
     from tvaudit.rollout.runtime import Runtime
 
-    policy = RemotePolicy(url, timeout=timeout)
+    policy = claim_server([url] if isinstance(url, str) else list(url), timeout)
     identity = policy.metadata.get("identity")
     if not identity:
         raise TvauditError(f"the policy server at {policy.url} reports no checkpoint identity; start it with "
@@ -207,6 +214,17 @@ def served_runtime(url: str, suite: str, backend: str = "libero", timeout: float
         env_backend = make_backend(backend)
     _check_inputs(policy, env_backend)
     return Runtime(env_backend, env_backend.suite(suite), policy, str(identity))
+
+
+def claim_server(urls: Sequence[str], timeout: float) -> RemotePolicy:
+    """The first of `urls` whose server this process can claim."""
+    refused = []
+    for u in urls:
+        try:
+            return RemotePolicy(u, timeout=timeout, claim=True)
+        except TvauditError as e:
+            refused.append(str(e))
+    raise TvauditError(f"no policy server could be claimed ({len(urls)} tried): " + "; ".join(refused))
 
 
 def _check_inputs(policy: RemotePolicy, env_backend: Any) -> None:

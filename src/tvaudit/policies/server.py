@@ -11,6 +11,7 @@ Endpoints (msgpack bodies, see protocol.py):
   POST /reset       -> forget per-episode state
   POST /apply_edit  {spec} -> edit_id      (one edit at a time)
   POST /clear_edit  -> whether an edit was reverted
+  POST /claim       {owner} -> reserve the server for one rollout worker (lapses after lease_s idle)
 
 Edits are server-wide state; every infer names the edit id its client expects,
 so a client never silently gets actions from a policy another client edited.
@@ -22,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import threading
+import time
 import traceback
 from collections.abc import Callable, Mapping
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -91,6 +93,7 @@ class PolicyServer:
         editor: Editor = weights_editor,
         request_timeout: float = 60.0,
         metadata: Mapping[str, Any] | None = None,
+        lease_s: float = 600.0,
     ):
         self.policy = policy
         self.obs_spec = obs_spec if obs_spec is not None else declared_obs_spec(policy)
@@ -98,6 +101,8 @@ class PolicyServer:
         self.metadata = dict(metadata or {})
         self._lock = threading.Lock()
         self._edit: tuple[str, dict, EditHandle] | None = None
+        self._lease_s = float(lease_s)
+        self._owner: tuple[str, float] | None = None  # (client id, time of its last request)
         self._thread: threading.Thread | None = None
         self._httpd = ThreadingHTTPServer((host, port), _make_handler(self, request_timeout))
         self._httpd.daemon_threads = True
@@ -155,6 +160,26 @@ class PolicyServer:
             self._edit = (eid, spec, handle)
         return eid
 
+    def touch(self, owner: Any) -> None:
+        """A request from `owner` renews its claim."""
+        with self._lock:
+            if owner is not None and self._owner is not None and self._owner[0] == owner:
+                self._owner = (owner, time.monotonic())
+
+    def claim(self, owner: Any) -> bool:
+        """Reserve this server for one client (one rollout worker); a claim idle for lease_s lapses."""
+        if not isinstance(owner, str) or not owner:
+            raise TvauditError("claim needs an owner id (a non-empty string)")
+        now = time.monotonic()
+        with self._lock:
+            if self._owner is not None and self._owner[0] != owner and now - self._owner[1] < self._lease_s:
+                raise TvauditError(
+                    f"claimed by another client (idle {now - self._owner[1]:.0f} s, lease {self._lease_s:g} s); "
+                    "run one rollout worker per policy server"
+                )
+            self._owner = (owner, now)
+        return True
+
     def clear_edit(self) -> bool:
         with self._lock:
             if self._edit is None:
@@ -196,6 +221,7 @@ def _make_handler(server: PolicyServer, request_timeout: float) -> type[BaseHTTP
         "/reset": lambda m: server.reset(),
         "/apply_edit": lambda m: server.apply_edit(m.get("spec")),
         "/clear_edit": lambda m: server.clear_edit(),
+        "/claim": lambda m: server.claim(m.get("owner")),
     }
 
     class Handler(BaseHTTPRequestHandler):
@@ -240,6 +266,7 @@ def _make_handler(server: PolicyServer, request_timeout: float) -> type[BaseHTTP
                 if not isinstance(message, dict):
                     raise TvauditError("request body must be a msgpack map")
                 check_version(message.get("protocol"), "the client")
+                server.touch(message.get("owner"))
                 return route(message)
 
             self._run(call)
