@@ -1,0 +1,173 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from statsmodels.stats.proportion import proportion_confint
+from typer.testing import CliRunner
+
+from tvaudit.bank import BankConfig, build_bank, evaluate_bank, load_bank, open_bank
+from tvaudit.bank import build as build_mod
+from tvaudit.errors import TvauditError
+from tvaudit.policies.embedded import load_net
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def tiny(cache):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TVAUDIT_CACHE", str(cache))
+    try:
+        yield build_bank(config=BankConfig.tiny())
+    finally:
+        mp.undo()
+
+
+@pytest.mark.slow
+def test_tiny_bank_structure(tiny):
+    assert tiny.skills == ["reach", "push"]
+    for path in [tiny.base, tiny.goal, *tiny.dense_experts.values(), *tiny.vectors.values()]:
+        assert path.is_file()
+    for skill, d in tiny.experts.items():
+        cfg = json.loads((d / "adapter_config.json").read_text())
+        assert cfg["r"] == 4 and (d / "adapter_model.safetensors").is_file()
+        assert set(cfg["modules_to_save"]) == {"action_head", "proprio_projector"}
+    m = tiny.manifest
+    for field in ("config", "seeds", "demos", "loss", "versions", "files", "dagger_success", "timing_s"):
+        assert field in m
+    assert m["seeds"] == {"init_seed": 42, "seed": 0}
+    assert all(len(v) >= 1 for k, v in m["loss"].items())
+    assert set(m["demos"]) == {"pretrain/door-close", "pretrain/reach-wall", "mt10/reach", "mt10/push"}
+
+
+@pytest.mark.slow
+def test_expert_is_a_real_peft_adapter_and_tau_is_expert_minus_base(tiny):
+    from peft import PeftModel
+
+    base = load_file(str(tiny.base))
+    for skill in tiny.skills:
+        model = PeftModel.from_pretrained(load_net(tiny.base), str(tiny.experts[skill]))
+        merged = model.merge_and_unload().state_dict()
+        dense = load_file(str(tiny.dense_experts[skill]))
+        assert set(merged) == set(dense) == set(base)
+        for k in dense:
+            torch.testing.assert_close(merged[k], dense[k], rtol=0, atol=1e-6)
+        tau = load_file(str(tiny.vectors[skill]))
+        assert set(tau) <= set(base)
+        for k in base:
+            expected = dense[k] - base[k]
+            if k in tau:
+                torch.testing.assert_close(tau[k], expected, rtol=0, atol=1e-6)
+            else:  # outside the LoRA targets and modules_to_save the expert equals the base
+                assert torch.equal(dense[k], base[k]), k
+        # LoRA really moved the vlm blocks, and the fully trained head moved too
+        assert tau["vlm.blocks.0.fc1.weight"].abs().max() > 0
+        assert any(tau[k].abs().max() > 0 for k in tau if k.startswith("action_head."))
+
+
+@pytest.mark.slow
+def test_policies_and_weights_keys(tiny):
+    for which in ["goal", "base", *tiny.skills]:
+        policy = tiny.policy(which)
+        ckpt = load_file(str(tiny.checkpoint(which)))
+        assert set(policy.weights()) == set(ckpt)
+        out = policy.predict({"state": np.zeros((2, 39), np.float32)}, ["reach the red goal position"] * 2)
+        assert out.shape == (2, 1, 4)
+    with pytest.raises(TvauditError, match="choose goal, base or a skill: reach, push"):
+        tiny.policy("door-open")
+
+
+@pytest.mark.slow
+def test_second_build_is_a_no_op_and_damage_is_rebuilt(tiny, cache, monkeypatch):
+    monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
+    monkeypatch.setattr(build_mod._Builder, "run", lambda self: pytest.fail("rebuilt a cached bank"))
+    again = build_bank(config=BankConfig.tiny())
+    assert again.root == tiny.root and again.manifest == tiny.manifest
+    assert load_bank(config=BankConfig.tiny()).root == tiny.root
+    assert open_bank(tiny.root).config == BankConfig.tiny()
+    # a damaged file: load refuses, build rebuilds (deterministically: same tensors again)
+    goal_before = {k: v.clone() for k, v in load_file(str(tiny.goal)).items()}  # load_file may map the file
+    raw = bytearray(tiny.goal.read_bytes())
+    raw[-4:] = b"\x00\x00\xc0\x7f"
+    tiny.goal.write_bytes(bytes(raw))
+    with pytest.raises(TvauditError, match="damaged"):
+        load_bank(config=BankConfig.tiny())
+    monkeypatch.undo()
+    monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
+    rebuilt = build_bank(config=BankConfig.tiny())
+    goal_after = load_file(str(rebuilt.goal))
+    for k in goal_before:
+        assert torch.equal(goal_before[k], goal_after[k]), k  # CPU training is deterministic for a seed
+
+
+@pytest.mark.slow
+def test_eval_rows_and_wilson(tiny):
+    rows = evaluate_bank(tiny, init_indices=range(0, 1))
+    assert [(r.model, r.skill) for r in rows] == [
+        ("goal", "reach"), ("goal", "push"), ("base", "reach"), ("base", "push"), ("expert", "reach"), ("expert", "push")]
+    for r in rows:
+        assert r.trials == 1 and r.max_steps == 300
+        z = 1.959963984540054  # Wilson by hand
+        p, n = r.successes / r.trials, r.trials
+        centre, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+        assert r.ci_low == pytest.approx(max(0, centre - half)) and r.ci_high == pytest.approx(min(1, centre + half))
+        assert (r.ci_low, r.ci_high) == pytest.approx(proportion_confint(r.successes, r.trials, method="wilson"))
+
+
+@pytest.mark.slow
+def test_merged_goal_is_base_plus_sum_of_vectors(cache, monkeypatch, tiny):
+    monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
+    merged = build_bank(config=BankConfig.tiny(goal="merged"))
+    base, goal = load_file(str(merged.base)), load_file(str(merged.goal))
+    taus = [load_file(str(p)) for p in merged.vectors.values()]
+    for k in base:
+        expected = base[k] + sum(t[k] for t in taus if k in t) if any(k in t for t in taus) else base[k]
+        torch.testing.assert_close(goal[k], expected, rtol=0, atol=1e-6)
+    # everything before the goal is shared with the multitask bank: same base, same experts
+    for k, v in load_file(str(tiny.base)).items():
+        assert torch.equal(v, base[k])
+
+
+def test_bad_config_names(tmp_path, monkeypatch):
+    monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path))
+    with pytest.raises(TvauditError, match="known suites"):
+        build_bank(suite="mt11")
+    with pytest.raises(TvauditError, match="known skills"):
+        build_bank(config=BankConfig(skills=("reach", "fly")))
+    with pytest.raises(TvauditError, match="cannot be 'pretrain'"):
+        build_bank(suite="pretrain")
+    with pytest.raises(TvauditError, match="is not built"):
+        load_bank(config=BankConfig.tiny(head="flow"))
+    assert not any(tmp_path.rglob("*.safetensors"))
+
+
+def test_unwritable_cache(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("TVAUDIT_CACHE", str(blocker / "x"))
+    with pytest.raises(TvauditError, match="not writable"):
+        build_bank(config=BankConfig.tiny())
+
+
+@pytest.mark.slow
+def test_cli_build_info_eval(tiny, cache, monkeypatch):
+    from tvaudit.cli import app
+
+    monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
+    runner = CliRunner()
+    res = runner.invoke(app, ["bank", "build", "--tiny"])
+    assert res.exit_code == 0, res.output
+    assert str(tiny.root) in res.output
+    res = runner.invoke(app, ["bank", "info", "--tiny"])
+    assert res.exit_code == 0 and "experts/reach" in res.output
+    res = runner.invoke(app, ["bank", "eval", "--tiny", "--indices", "0-0", "--json", str(cache / "rows.json")])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((cache / "rows.json").read_text())
+    assert len(rows) == 6 and {r["model"] for r in rows} == {"goal", "base", "expert"}
+    res = runner.invoke(app, ["bank", "eval", "--tiny", "--indices", "5-2"])
+    assert res.exit_code != 0 and "need 0 <= a <= b" in str(res.exception)
