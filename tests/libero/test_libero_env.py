@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import IMAGE, TinyLiberoPolicy
+from test_readme_plan import GOAL_SKILLS
 
 from tvaudit.envs.libero import AGENTVIEW, MAX_STEPS, NOOP, PROPRIO, WAIT_STEPS, WRIST, LiberoBackend
 from tvaudit.envs.lockstep import run_lockstep
@@ -35,7 +36,7 @@ def test_each_suite_builds_an_env_from_its_init_states(backend, suite):
 
 def test_goal_suite_task_order_and_bad_indices(backend):
     s = backend.suite("libero_goal")
-    assert s.names[0] == GOAL_T0 and s.skills[0].instruction == "open the middle drawer of the cabinet"
+    assert s.names == GOAL_SKILLS and s.skills[0].instruction == "open the middle drawer of the cabinet"
     with pytest.raises(TvauditError, match=r"init index must be an integer in 0..49"):
         backend.make_env("libero_goal", GOAL_T0, 50)
     with pytest.raises(TvauditError, match="unknown skill 'fly'"):
