@@ -73,19 +73,21 @@ def test_report_of_an_interrupted_run_says_resume(tmp_path):
 
 @pytest.mark.slow
 def test_kill_9_mid_audit_then_resume_equals_uninterrupted(tmp_path):
-    goal_kwargs = {"step_sleep": 0.003}
-    d = plan_dict(tmp_path, entries=[{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.8]}], trials=6)
-    d["runtime"]["kwargs"].update(goal_kwargs)
+    from tvaudit.audit.plan import parse_plan
+    from tvaudit.audit.runner import Audit
+
+    d = plan_dict(tmp_path, entries=[{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.8]}], trials=5)
     d["batch_episodes"] = 4
+    slow = {**d, "runtime": {**d["runtime"], "kwargs": {**d["runtime"]["kwargs"], "step_sleep": 0.002}}}
     plan = tmp_path / "plan.yaml"
-    plan.write_text(yaml.safe_dump(d))
+    plan.write_text(yaml.safe_dump(slow))
     killed = tmp_path / "killed"
     env = {**os.environ, "PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
     proc = subprocess.Popen([*TVAUDIT, "audit", str(plan), "--run-dir", str(killed)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     n, deadline = 0, time.time() + 120
-    while time.time() < deadline and proc.poll() is None and n < 30:
-        time.sleep(0.1)
+    while time.time() < deadline and proc.poll() is None and n < 20:
+        time.sleep(0.05)
         if (killed / "store.sqlite").exists():
             try:
                 with ResultsStore(killed / "store.sqlite") as s:
@@ -97,8 +99,9 @@ def test_kill_9_mid_audit_then_resume_equals_uninterrupted(tmp_path):
     proc.wait()
     assert not (killed / "cells.csv").exists()
     cli("resume", killed)
+    # the uninterrupted reference, in-process and without the slowdown (same policy, same condition ids)
     clean = tmp_path / "clean"
-    cli("audit", plan, "--run-dir", clean)
+    Audit(parse_plan(d), clean, report=False).run()
     assert episodes(killed) == episodes(clean)
     assert (killed / "cells.csv").read_text() == (clean / "cells.csv").read_text()
     s_k, s_c = (json.loads((r / "summary.json").read_text()) for r in (killed, clean))
