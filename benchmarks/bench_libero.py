@@ -9,6 +9,8 @@ which never succeed, so every episode runs its full length):
   engine, local policy   run_lockstep over LiberoEnv (render in observe(), flip, resize, proprio)
   engine, served policy  the same with the policy behind a PolicyServer (HTTP + msgpack)
 
+plus the cost of one observe() against the two raw camera renders it wraps.
+
 Usage: python benchmarks/bench_libero.py [--steps 300] [--render-steps 40] [--chunk 8] [--size 224]
 """
 
@@ -83,6 +85,16 @@ def main() -> None:
         "bare, render / step": bare(sim, a.render_steps, 1, render),
         f"bare, render / {a.chunk} steps": bare(sim, a.steps, a.chunk, render),
     }
+    calls = 20
+    t = time.perf_counter()
+    for _ in range(calls):
+        for camera in CAMERAS.values():
+            sim.sim.render(camera_name=camera, width=render, height=render)
+    raw_ms = 1000 * (time.perf_counter() - t) / calls
+    t = time.perf_counter()
+    for _ in range(calls):
+        env.observe()
+    observe_ms = 1000 * (time.perf_counter() - t) / calls
     env.close()  # back to the pool: the engine runs reuse this simulator
     rows["engine, local policy"] = engine(backend, ZeroPolicy(a.chunk, a.size), a.steps)
     with PolicyServer(ZeroPolicy(a.chunk, a.size)) as server:
@@ -92,6 +104,8 @@ def main() -> None:
     ref = rows[f"bare, render / {a.chunk} steps"]
     print(f"libero_goal task 0, render {render}px -> policy {a.size}px, chunk {a.chunk}; "
           f"first reset (build) {build_s:.1f} s, reset (hard_reset=False, + 10 wait steps) {reset_s:.2f} s")
+    print(f"observe() {observe_ms:.0f} ms per call vs {raw_ms:.0f} ms for the two raw renders "
+          f"({observe_ms / raw_ms:.2f}x: flip, resize, proprio)")
     print(f"{'loop':32s} {'steps/s':>9s} {'vs bare render/chunk':>21s}")
     for name, sps in rows.items():
         print(f"{name:32s} {sps:9.1f} {sps / ref:20.2f}x")
