@@ -11,7 +11,9 @@ model sizes, it measures
   * that the N-vector cosine matrix reads each tensor of each vector exactly once.
 
 Every method runs in a fresh child process after the inputs were read once (warm
-page cache); each child reports its own peak RSS (ru_maxrss). Outputs are checked
+page cache), --repeat times interleaved; the minimum time is reported (the machine
+is shared and noisy) and every run's time is listed. Peak RSS is ru_maxrss of the
+child. Outputs are checked
 against each other. Temp files are deleted at the end unless --keep.
 
     python benchmarks/bench_edit.py --mergekit-bin /tmp/mkvenv/bin
@@ -98,33 +100,40 @@ def child_tvaudit(goal: str, tau: str, out: str, alpha: float) -> dict:
 
 
 def child_numpy(goal: str, tau: str, out: str, alpha: float, chunk_elems: int = 1 << 22) -> dict:
-    """Plain numpy: memory-map both files, compute chunk by chunk, write, fsync, rename."""
+    """Plain numpy: read both files chunk by chunk into reused buffers, compute, write, fsync, rename."""
     import numpy as np
 
     t0 = time.perf_counter()
 
-    def header(path):
-        with open(path, "rb") as fh:
-            n = int.from_bytes(fh.read(8), "little")
-            return n, json.loads(fh.read(n))
+    def header(fh):
+        n = int.from_bytes(fh.read(8), "little")
+        raw = fh.read(n)
+        h = json.loads(raw)
+        h.pop("__metadata__", None)
+        return 8 + n, h, raw
 
-    ng, hg = header(goal)
-    nt, ht = header(tau)
-    hg.pop("__metadata__", None)
-    ht.pop("__metadata__", None)
-    g = np.memmap(goal, dtype=np.float32, mode="r", offset=8 + ng)
-    t = np.memmap(tau, dtype=np.float32, mode="r", offset=8 + nt)
     a = np.float32(alpha)
+    g_buf, t_buf = np.empty(chunk_elems, np.float32), np.empty(chunk_elems, np.float32)
     tmp = out + ".tmp"
-    with open(goal, "rb") as fh, open(tmp, "wb") as fo:
-        fo.write(fh.read(8 + ng))  # same keys, shapes and dtypes as the goal: same header
+    with open(goal, "rb") as fg, open(tau, "rb") as ft, open(tmp, "wb") as fo:
+        g_start, hg, raw = header(fg)
+        t_start, ht, _ = header(ft)
+        fo.write(len(raw).to_bytes(8, "little") + raw)  # same keys, shapes, dtypes as the goal
         for key, info in sorted(hg.items(), key=lambda kv: kv[1]["data_offsets"][0]):
-            assert info["dtype"] == "F32" and ht[key]["dtype"] == "F32"
-            gs, ge = (x // 4 for x in info["data_offsets"])
-            ts = ht[key]["data_offsets"][0] // 4
-            for lo in range(0, ge - gs, chunk_elems):
-                hi = min(lo + chunk_elems, ge - gs)
-                fo.write(memoryview(g[gs + lo:gs + hi] - a * t[ts + lo:ts + hi]))
+            assert info["dtype"] == "F32" and ht[key]["dtype"] == "F32" and ht[key]["shape"] == info["shape"]
+            lo, hi = info["data_offsets"]
+            fg.seek(g_start + lo)
+            ft.seek(t_start + ht[key]["data_offsets"][0])
+            left = (hi - lo) // 4
+            while left:
+                n = min(left, chunk_elems)
+                g, t = g_buf[:n], t_buf[:n]
+                fg.readinto(memoryview(g))
+                ft.readinto(memoryview(t))
+                np.multiply(t, -a, out=t)
+                np.add(g, t, out=g)
+                fo.write(memoryview(g))
+                left -= n
         fo.flush()
         os.fsync(fo.fileno())
     os.replace(tmp, out)
@@ -224,6 +233,7 @@ def main() -> None:
     ap.add_argument("--geometry-vectors", type=int, default=10)
     ap.add_argument("--geometry-layers", type=int, default=4)
     ap.add_argument("--alpha", type=float, default=1.0)
+    ap.add_argument("--repeat", type=int, default=3, help="runs per method; the minimum time is reported")
     ap.add_argument("--keep", action="store_true")
     args = ap.parse_args()
     if args.child:
@@ -258,25 +268,43 @@ def main() -> None:
             warm([paths["goal"], paths["tau"], paths["expert"]])
             row: dict = {"checkpoint_gb": size_gb, "largest_tensor_mib": largest_mb}
             outs = {}
-            for name in ("numpy", "tvaudit"):
-                outs[name] = d / f"out_{name}.safetensors"
-                r = run_child(name, paths["goal"], paths["tau"], outs[name], args.alpha)
-                row[name] = {k: r[k] for k in ("wall_s", "work_s", "maxrss_mb")}
+            # the first tvaudit run also hashes its inputs for the manifest; later runs on the same
+            # inputs find the hashes remembered (the common case: many edits of one goal)
+            outs = {name: d / f"out_{name}.safetensors" for name in ("numpy", "tvaudit")}
+            r = run_child("tvaudit", paths["goal"], paths["tau"], outs["tvaudit"], args.alpha)
+            row["tvaudit_cold_hash"] = {k: r[k] for k in ("wall_s", "work_s", "maxrss_mb")}
+            runs: dict[str, list[dict]] = {"numpy": [], "tvaudit": [], "mergekit": []}
+            for _ in range(args.repeat):  # interleaved, so load changes hit every method alike
+                for name in ("numpy", "tvaudit"):
+                    for f in (outs[name], outs[name].with_name(outs[name].stem + ".manifest.json")):
+                        f.unlink(missing_ok=True)
+                    runs[name].append(run_child(name, paths["goal"], paths["tau"], outs[name], args.alpha))
+                if args.mergekit_bin:
+                    mk_out = d / "out_mergekit"
+                    shutil.rmtree(mk_out, ignore_errors=True)
+                    runs["mergekit"].append(
+                        mergekit_negate(args.mergekit_bin, paths["goal"].parent, paths["expert"].parent, mk_out, args.alpha))
+            for name, rs in runs.items():
+                if rs:
+                    row[name] = {"wall_s": min(x["wall_s"] for x in rs), "maxrss_mb": max(x["maxrss_mb"] for x in rs),
+                                 "wall_s_all": [round(x["wall_s"], 2) for x in rs]}
+                    if "work_s" in rs[0]:
+                        row[name]["work_s"] = min(x["work_s"] for x in rs)
+                        row[name]["work_s_all"] = [round(x["work_s"], 2) for x in rs]
             row["tvaudit_vs_numpy_rel_diff"] = check_same(outs["tvaudit"], outs["numpy"])
             outs["numpy"].unlink()
             if args.mergekit_bin:
-                mk_out = d / "out_mergekit"
-                r = mergekit_negate(args.mergekit_bin, paths["goal"].parent, paths["expert"].parent, mk_out, args.alpha)
-                row["mergekit"] = {k: r[k] for k in ("wall_s", "maxrss_mb")}
-                mk_file = next(mk_out.glob("*.safetensors"))
+                mk_file = next((d / "out_mergekit").glob("*.safetensors"))
                 # mergekit recomputes tau = expert - goal, so agreement is to float32 rounding of that difference
                 row["tvaudit_vs_mergekit_rel_diff"] = check_same(outs["tvaudit"], mk_file, rtol=1e-3)
-                shutil.rmtree(mk_out)
+                shutil.rmtree(d / "out_mergekit")
             for k, v in row.items():
                 print(f"  {k}: {v}")
             nw, tw = row["numpy"], row["tvaudit"]
+            cw = row["tvaudit_cold_hash"]
             print(f"  tvaudit / numpy time: {tw['work_s'] / nw['work_s']:.2f}x (in-process work), "
-                  f"{tw['wall_s'] / nw['wall_s']:.2f}x (process wall incl. imports)")
+                  f"{tw['wall_s'] / nw['wall_s']:.2f}x (process wall incl. imports); with input hashing: "
+                  f"{cw['work_s'] / nw['work_s']:.2f}x, {cw['wall_s'] / nw['wall_s']:.2f}x")
             if "mergekit" in row:
                 print(f"  mergekit / tvaudit wall: {row['mergekit']['wall_s'] / tw['wall_s']:.2f}x")
             print(f"  peak RSS / largest tensor: tvaudit {tw['maxrss_mb'] / largest_mb:.2f}, numpy "

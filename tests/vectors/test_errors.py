@@ -130,3 +130,14 @@ def test_spec_yaml_paths_are_relative_to_the_file_and_inputs_listed(tmp_path):
 def test_edit_to_file_needs_a_goal(ckpt, tmp_path):
     with pytest.raises(TvauditError, match="goal"):
         edit_to_file(parse_spec({"op": "negate", "vectors": [ckpt["tau0"]], "alpha": 1.0}), tmp_path / "o.safetensors")
+
+
+def test_float32_overflow_is_refused(tmp_path):
+    big = {"w": torch.full((4,), 3e38)}
+    save_file(big, str(tmp_path / "g.safetensors"))
+    save_file({"w": torch.full((4,), -3e38)}, str(tmp_path / "t.safetensors"))
+    spec = parse_spec({"op": "negate", "goal": tmp_path / "g.safetensors", "vectors": [tmp_path / "t.safetensors"],
+                       "alpha": 1.0})
+    with pytest.raises(TvauditError, match="overflows float32 in tensor 'w'"):
+        edit_to_file(spec, tmp_path / "o.safetensors")
+    assert not (tmp_path / "o.safetensors").exists()

@@ -44,13 +44,10 @@ def open_source(path: Path) -> TensorSource:
 
 
 def check_finite(t: torch.Tensor, key: str, where: str) -> None:
-    """Refuse NaN / inf. One reduction (min and max propagate NaN and inf) instead of an
-    elementwise mask, which is ~10x slower on multi-GB checkpoints; the full check runs
-    only to word the error."""
-    if t.is_floating_point() and t.numel():
-        lo, hi = torch.aminmax(t)
-        if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
-            _full_check_finite(t, key, where)
+    """Refuse NaN / inf, with one reduction in the common case (an elementwise mask is ~10x
+    slower on multi-GB checkpoints); the full check runs only to word the error."""
+    if not _finite(t):
+        _full_check_finite(t, key, where)
 
 
 class VectorCache:
@@ -111,6 +108,7 @@ class EditPlan:
     selected: list[str]  # keys whose delta may be non-zero
     delta: Callable[[str], torch.Tensor | None]  # key -> float32 delta (None: unchanged)
     add_to: Callable[[str, torch.Tensor], bool]  # add the delta into a float32 tensor; False if unchanged
+    edited: Callable  # (key, anchor tensor, out dtype, where) -> the edited tensor, out dtype
     scale: float = 1.0  # rel_norm rescaling applied inside `delta`
     stats: dict = field(default_factory=dict)
 
@@ -127,7 +125,7 @@ def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource],
     floating = [k for k in anchor_keys if anchor.info(k).dtype.is_floating_point]
     selected = select_keys(floating, component_map, spec.components, spec.layer_indices)
 
-    def read(key: str) -> list[torch.Tensor | None]:
+    def read(key: str, check: bool = True) -> list[torch.Tensor | None]:
         cache: dict[int, torch.Tensor] = {}
         out = []
         for v in vectors:
@@ -136,7 +134,7 @@ def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource],
                 continue
             if id(v) not in cache:
                 t = v.get(key)
-                if not isinstance(v, _CachedSource):  # a cache checks once, when it loads
+                if check and not isinstance(v, _CachedSource):  # a cache checks once, when it loads
                     check_finite(t, key, str(v.path))
                 cache[id(v)] = t.float()
             out.append(cache[id(v)])
@@ -177,7 +175,56 @@ def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource],
                 changed = True
         return changed
 
-    return EditPlan(anchor_keys, selected, delta_of, add_to, scale, stats)
+    def edited(key: str, anchor_t: torch.Tensor, dtype: torch.dtype, where: str) -> torch.Tensor:
+        """The edited tensor in the output dtype. The finiteness check and the arithmetic run
+        chunk by chunk while a chunk is in cache, so the data crosses memory once."""
+        terms: list[tuple[torch.Tensor, float, str | None]] = []
+        if key in sel and delta.weights is not None:
+            for v, tau, w in zip(vectors, read(key, check=False), delta.weights):
+                if tau is not None and w != 0:
+                    terms.append((tau.reshape(-1), float(w * scale), str(v.path)))
+        elif key in sel:
+            d = delta_of(key)  # non-linear operators: the delta, its inputs checked whole
+            if d is not None:
+                terms.append((d.reshape(-1), 1.0, None))
+        if not terms:
+            check_finite(anchor_t, key, where)
+            return anchor_t.to(dtype)
+        flat = anchor_t.reshape(-1)
+        in_place = flat.dtype == torch.float32 == dtype  # a source's tensor is a fresh copy
+        out = flat if in_place else torch.empty(flat.numel(), dtype=dtype)
+        for lo in range(0, flat.numel(), _CHUNK):
+            work = flat[lo : lo + _CHUNK]
+            if not _finite(work):
+                check_finite(anchor_t, key, where)
+            work = work.float()
+            for tau, w, _ in terms:
+                work.add_(tau[lo : lo + _CHUNK], alpha=w)
+            # NaN / inf in a vector reaches the result: one check of the hot chunk covers them all
+            if not _finite(work):
+                for tau, _, path in terms:
+                    check_finite(tau, key, path or "the edit's delta")
+                raise TvauditError(f"{where}: the edit overflows float32 in tensor {key!r}; lower alpha")
+            if not in_place:
+                out[lo : lo + _CHUNK] = work
+        return out.view(anchor_t.shape)
+
+    return EditPlan(anchor_keys, selected, delta_of, add_to, edited, scale, stats)
+
+
+# elements per chunk of the streaming pass: 128 KiB of float32 stays in L2, and below torch's
+# parallel grain size (32768) each op runs on one thread: on a loaded machine, thread hand-offs
+# for such memory-bound ops cost more than they gain
+_CHUNK = 1 << 15
+
+
+def _finite(t: torch.Tensor) -> bool:
+    """All entries finite. The sum is non-finite if any entry is (NaN and inf propagate), so one
+    reduction decides the common case; only a non-finite sum (or a sum that overflowed) needs
+    the elementwise test."""
+    if not t.is_floating_point() or not t.numel():
+        return True
+    return bool(torch.isfinite(t.sum())) or bool(torch.isfinite(t).all())
 
 
 def _rel_norm_scale(spec, selected, read, delta, ref: TensorSource, stats: dict) -> float:
@@ -206,14 +253,6 @@ def _out_dtype(spec: EditSpec, anchor_dtype: torch.dtype) -> torch.dtype:
     return _DTYPES[spec.dtype]
 
 
-def _edited(plan: EditPlan, key: str, anchor_t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    if key not in plan.selected_set:
-        return anchor_t.to(dtype)
-    work = anchor_t.float()  # float32 arithmetic; a float32 tensor from a source is a fresh copy
-    plan.add_to(key, work)
-    return work.to(dtype)
-
-
 def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component_map=None) -> Path:
     """Apply `spec` to its anchor checkpoint and write OUT (+ OUT.manifest.json) atomically.
 
@@ -233,10 +272,8 @@ def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component
     entries = [(k, anchor.info(k).shape, _out_dtype(spec, anchor.info(k).dtype)) for k in plan.keys]
     with StreamingSafetensorsWriter(out, entries, metadata={"tvaudit_op": spec.op}, force=force) as w:
         for key, _shape, dtype in entries:
-            t = anchor.get(key)
-            check_finite(t, key, str(anchor.path))
-            w.write(key, _edited(plan, key, t, dtype))
-    inputs = file_hashes([anchor, *sources.values()])
+            w.write(key, plan.edited(key, anchor.get(key), dtype, str(anchor.path)))
+    inputs = file_hashes([anchor, *sources.values()])  # remembered across edits of the same inputs
     write_json_atomic(manifest_path(out), build_manifest(spec.op, inputs, _manifest_params(spec, plan)))
     return out
 

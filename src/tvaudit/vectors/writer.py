@@ -96,18 +96,39 @@ class StreamingSafetensorsWriter:
         return self
 
     def write(self, key: str, tensor: torch.Tensor) -> None:
+        """The next declared tensor, whole."""
+        e = self._expect(key)
+        if tuple(tensor.shape) != e.shape:
+            raise TvauditError(f"{self.out}: {key!r} declared with shape {e.shape}, got {tuple(tensor.shape)}")
+        self.write_parts(key, [tensor])
+
+    def write_parts(self, key: str, parts) -> None:
+        """The next declared tensor as consecutive flat chunks (any split), so a caller can
+        compute and write it piece by piece."""
+        e = self._expect(key)
+        written = 0
+        for part in parts:
+            if part.dtype != e.dtype:
+                raise TvauditError(f"{self.out}: {key!r} declared as {e.dtype}, got a {part.dtype} chunk")
+            t = part.detach().to("cpu").contiguous()
+            if t.numel():
+                # a uint8 view exposes the raw bytes of any dtype (bf16 included) without a copy
+                raw = t.reshape(-1).view(torch.uint8).numpy()
+                written += raw.nbytes
+                if written > e.end - e.start:
+                    break
+                self._fh.write(raw.data)
+        if written != e.end - e.start:
+            raise TvauditError(f"{self.out}: {key!r} needs {e.end - e.start} bytes, got {written}")
+        self._next += 1
+
+    def _expect(self, key: str) -> _Entry:
         if self._next >= len(self._entries):
             raise TvauditError(f"{self.out}: tensor {key!r} was not declared in the header")
         e = self._entries[self._next]
-        if key != e.key or tuple(tensor.shape) != e.shape or tensor.dtype != e.dtype:
-            raise TvauditError(
-                f"{self.out}: expected {e.key!r} {e.shape} {e.dtype} next, got {key!r} {tuple(tensor.shape)} {tensor.dtype}"
-            )
-        t = tensor.detach().to("cpu").contiguous()
-        if t.numel():
-            # a uint8 view exposes the raw bytes of any dtype (bf16 included) without a copy
-            self._fh.write(t.reshape(-1).view(torch.uint8).numpy().data)
-        self._next += 1
+        if key != e.key:
+            raise TvauditError(f"{self.out}: expected {e.key!r} next, got {key!r}")
+        return e
 
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
