@@ -106,3 +106,22 @@ def test_kill_9_mid_audit_then_resume_equals_uninterrupted(tmp_path):
     assert (killed / "cells.csv").read_text() == (clean / "cells.csv").read_text()
     s_k, s_c = (json.loads((r / "summary.json").read_text()) for r in (killed, clean))
     assert s_k["rows"] == s_c["rows"] and s_k["sweep"] == s_c["sweep"]
+
+
+@pytest.mark.slow
+def test_demo_quick_end_to_end(tmp_path):
+    """The first-contact path: tiny bank (built into the cache on first use), matrix, sweep, alpha*, held-out."""
+    run = tmp_path / "demo"
+    out = cli("demo", "--quick", "--run-dir", run)
+    assert "report:" in out.stdout
+    summary = json.loads((run / "summary.json").read_text())
+    skills = summary["run"]["skills"]
+    assert len(skills) == 2 and summary["tasks"] == skills
+    assert {c["trials"] for c in summary["cells"]} == {3}
+    assert len(summary["cells"]) == 2 + 2 * 2
+    assert set(summary["sweep"]) == set(skills)
+    assert {r["target"] for r in summary["heldout"]} == set(summary["alpha_star"])
+    html = (run / "index.html").read_text()
+    assert "<img" in html and "data:image/png;base64" in html
+    with ResultsStore(run / "store.sqlite") as s:
+        assert s.count() == summary["run"]["episodes_stored"]

@@ -21,6 +21,7 @@ class AlphaRule(BaseModel):
 
     target_max: float = Field(0.0, ge=0, le=100, description="a target SR (percent) at or below this qualifies")
     prefer: Literal["max_control", "smallest"] = "max_control"
+    require_diagnostic: bool = True  # no alpha* for a target whose baseline is below the diagnostic floor
 
     def qualifies(self, target_sr: float) -> bool:
         return target_sr <= self.target_max + 1e-9

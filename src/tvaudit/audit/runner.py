@@ -297,12 +297,21 @@ class Audit:
             out[t] = pts
         return out
 
+    def _rule_applies(self, target: str) -> bool:
+        """False for a target below the diagnostic floor when the rule requires a diagnostic baseline."""
+        if not self._entry("sweep").rule.require_diagnostic:
+            return True
+        b = self._sr(self._baseline(self.sel)[0].condition.condition_id, target, self.sel)
+        return b is not None and b >= self.plan.thresholds.floor
+
     def _sweep_control_items(self) -> list[Labelled]:
         sweep = self._entry("sweep")
         if sweep is None:
             return []
         planned = []
         for t, pts in self.sweep_points().items():
+            if not self._rule_applies(t):
+                continue  # alpha* is not chosen for it, so its controls are not needed
             planned += [self._sweep_planned(t, p.alpha, tuple(self.skills)) for p in pts
                         if sweep.rule.qualifies(p.target_sr)]
         return self._bind(planned, self.sel)
@@ -312,6 +321,8 @@ class Audit:
         out = {}
         if sweep is not None:
             for t, pts in self.sweep_points().items():
+                if not self._rule_applies(t):
+                    continue
                 a = select_alpha(pts, sweep.rule)
                 if a is not None:
                     out[t] = a
