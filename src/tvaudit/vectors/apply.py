@@ -20,9 +20,9 @@ import torch
 from tvaudit.errors import TvauditError
 from tvaudit.vectors import registry
 from tvaudit.vectors.gram import accumulate_gram, sq_norm
+from tvaudit.vectors.hashing import file_hashes
 from tvaudit.vectors.restrict import select_keys
 from tvaudit.vectors.spec import EditSpec, spec_params
-from tvaudit.vectors.hashing import file_hashes
 from tvaudit.vectors.writer import (
     StreamingSafetensorsWriter,
     build_manifest,
@@ -51,7 +51,7 @@ def check_finite(t: torch.Tensor, key: str, where: str) -> None:
 
 
 class VectorCache:
-    """Task vectors kept in memory as float32 (CPU), so an alpha sweep reads each file once.
+    """Task vectors kept in memory as float32, so an alpha sweep reads each file once.
 
     Memory: the float32 size of every cached vector, on `device` (put it on the policy's
     device so a GPU sweep adds without host copies). Cached tensors are shared; the
@@ -116,8 +116,31 @@ class EditPlan:
         self.selected_set = set(self.selected)
 
 
-def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource], component_map) -> EditPlan:
-    """Validate the inputs against the anchor, select keys, run the first pass if needed."""
+class BufferPool:
+    """Reused read buffers, one per (source, shape, dtype), for sources that read natively into
+    a buffer: filling warm memory is much cheaper than faulting in fresh pages per tensor. A
+    tensor it returns is valid until the next read of the same source and shape."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[tuple, torch.Tensor] = {}
+
+    def read(self, source: TensorSource, key: str) -> torch.Tensor:
+        if type(source).read_into is TensorSource.read_into:  # would copy from get(): no gain
+            return source.get(key)
+        info = source.info(key)
+        slot = (id(source), tuple(info.shape), info.dtype)
+        if slot not in self._bufs:
+            self._bufs[slot] = torch.empty(info.shape, dtype=info.dtype)
+        return source.read_into(key, self._bufs[slot])
+
+
+def plan_edit(
+    spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource], component_map, pool: BufferPool | None = None
+) -> EditPlan:
+    """Validate the inputs against the anchor, select keys, run the first pass if needed.
+
+    With a `pool`, vector tensors are read into its reused buffers: a tensor the plan hands
+    out is then only valid until the plan reads the next key."""
     anchor_keys = anchor.keys()
     for v in {id(v): v for v in vectors}.values():
         check_subset(v, anchor, "task vector", "the checkpoint it edits")
@@ -133,7 +156,7 @@ def plan_edit(spec: EditSpec, anchor: TensorSource, vectors: list[TensorSource],
                 out.append(None)
                 continue
             if id(v) not in cache:
-                t = v.get(key)
+                t = pool.read(v, key) if pool is not None else v.get(key)
                 if check and not isinstance(v, _CachedSource):  # a cache checks once, when it loads
                     check_finite(t, key, str(v.path))
                 cache[id(v)] = t.float()
@@ -256,6 +279,10 @@ def _out_dtype(spec: EditSpec, anchor_dtype: torch.dtype) -> torch.dtype:
 def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component_map=None) -> Path:
     """Apply `spec` to its anchor checkpoint and write OUT (+ OUT.manifest.json) atomically.
 
+    Memory: one reused read buffer per input and distinct tensor shape (so about the largest
+    tensor per input, plus the smaller shapes), plus the delta for non-linear operators;
+    the arithmetic itself runs on cache-sized chunks.
+
     Every check (keys, shapes, components, alpha, existing output) happens before the
     output is created; a non-finite value met while streaming aborts and removes the
     temp file, so OUT is either complete or absent.
@@ -268,11 +295,13 @@ def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component
     anchor = open_source(anchor_path)
     sources = {p: open_source(p) for p in dict.fromkeys(spec.vector_paths())}
     vectors = [sources[p] for p in spec.vector_paths()]
-    plan = plan_edit(spec, anchor, vectors, component_map or _component_map(anchor))
+    pool = BufferPool()
+    plan = plan_edit(spec, anchor, vectors, component_map or _component_map(anchor), pool)
     entries = [(k, anchor.info(k).shape, _out_dtype(spec, anchor.info(k).dtype)) for k in plan.keys]
     with StreamingSafetensorsWriter(out, entries, metadata={"tvaudit_op": spec.op}, force=force) as w:
         for key, _shape, dtype in entries:
-            w.write(key, plan.edited(key, anchor.get(key), dtype, str(anchor.path)))
+            # the anchor's buffer is edited in place and written before the next read reuses it
+            w.write(key, plan.edited(key, pool.read(anchor, key), dtype, str(anchor.path)))
     inputs = file_hashes([anchor, *sources.values()])  # remembered across edits of the same inputs
     write_json_atomic(manifest_path(out), build_manifest(spec.op, inputs, _manifest_params(spec, plan)))
     return out
@@ -291,16 +320,14 @@ class InPlaceEdit:
     """An edit applied to live weights; `revert()` restores them bitwise.
 
     Keeps a copy of every touched tensor (its dtype, its device): the memory cost is the
-    size of the edited part of the model (all of it for a base-anchored edit).
+    size of the edited part of the model (all of it for a base-anchored edit). Stacked
+    edits must be reverted in reverse order of application.
     """
 
     def __init__(self, weights: MutableMapping[str, torch.Tensor], originals: dict[str, torch.Tensor], plan: EditPlan):
         self.weights, self.plan = weights, plan
-        self._originals = originals
-
-    @property
-    def touched(self) -> list[str]:
-        return list(self._originals)
+        self._originals: dict[str, torch.Tensor] | None = originals
+        self.touched: list[str] = list(originals)
 
     @property
     def active(self) -> bool:
