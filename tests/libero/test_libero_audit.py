@@ -6,7 +6,7 @@ import csv
 
 import pytest
 import torch
-from conftest import IMAGE, RENDER, TinyLiberoPolicy
+from libero_tiny import IMAGE, RENDER, TinyLiberoPolicy
 from safetensors.torch import save_file
 
 from tvaudit.audit.plan import parse_plan

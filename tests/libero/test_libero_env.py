@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import IMAGE, TinyLiberoPolicy
+from libero_tiny import IMAGE, TinyLiberoPolicy
 from test_readme_plan import GOAL_SKILLS
 
 from tvaudit.envs.libero import AGENTVIEW, MAX_STEPS, NOOP, PROPRIO, WAIT_STEPS, WRIST, LiberoBackend

@@ -1,69 +1,11 @@
-"""A tiny torch policy with declared observation spec, served in-process on an ephemeral port."""
+"""Server fixtures: the tiny policy served in-process on an ephemeral port."""
 
 from __future__ import annotations
 
-import time
-
-import numpy as np
 import pytest
-import torch
+from served_tiny import ShiftEdit, TinyPolicy
 
-from tvaudit.policies.base import EditablePolicy
 from tvaudit.policies.server import PolicyServer
-
-
-class TinyPolicy(EditablePolicy):
-    """Linear map from (image, state, instruction length) to a 2-step chunk of 3-d actions."""
-
-    chunk_size = 2
-    action_dim = 3
-    obs_spec = {"image": ((4, 4, 3), "uint8"), "state": ((5,), "float32")}
-
-    def __init__(self, seed: int = 0, delay_s: float = 0.0):
-        g = torch.Generator().manual_seed(seed)
-        self.net = torch.nn.Linear(4 * 4 * 3 + 5 + 1, self.chunk_size * self.action_dim)
-        with torch.no_grad():
-            for p in self.net.parameters():
-                p.copy_(torch.randn(p.shape, generator=g))
-        self.delay_s = delay_s
-        self.resets = 0
-
-    def predict(self, obs, instructions):
-        time.sleep(self.delay_s)
-        b = len(instructions)
-        image = torch.from_numpy(obs["image"]).reshape(b, -1).float() / 255.0
-        lengths = torch.tensor([[len(s) / 10.0] for s in instructions])
-        x = torch.cat([image, torch.from_numpy(obs["state"]), lengths], dim=1)
-        with torch.no_grad():
-            return self.net(x).reshape(b, self.chunk_size, self.action_dim).numpy()
-
-    def reset(self):
-        self.resets += 1
-
-    def weights(self):
-        return dict(self.net.named_parameters())
-
-
-class ShiftEdit:
-    """Reference editor for the server tests: add `delta` to one tensor, restore the saved copy on revert."""
-
-    def __init__(self, policy, spec):
-        self.tensor = policy.weights()[spec["key"]]
-        self.saved = self.tensor.detach().clone()
-        with torch.no_grad():
-            self.tensor.add_(float(spec["delta"]))
-
-    def revert(self):
-        with torch.no_grad():
-            self.tensor.copy_(self.saved)
-
-
-def make_obs(b: int, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return {
-        "image": rng.integers(0, 256, size=(b, 4, 4, 3), dtype=np.uint8),
-        "state": rng.standard_normal((b, 5)).astype(np.float32),
-    }
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 import torch
-from conftest import ShiftEdit, TinyPolicy, make_obs
+from served_tiny import ShiftEdit, TinyPolicy, make_obs
 
 import tvaudit.policies.server as server_mod
 from tvaudit.errors import TvauditError
