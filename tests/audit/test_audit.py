@@ -144,6 +144,15 @@ def test_full_audit_matches_independent_closed_loop(tmp_path):
     assert stored_plan(run) == plan
 
 
+def test_corrupt_store_in_run_dir_is_refused_before_rollout(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "store.sqlite").write_bytes(b"garbage" * 1000)
+    with pytest.raises(TvauditError, match="corrupt"):
+        Audit(parse_plan(plan_dict(tmp_path, entries=[{"kind": "matrix"}])), run, report=False).run()
+    assert sorted(p.name for p in run.iterdir()) == ["store.sqlite"]
+
+
 def test_resume_recomputes_from_the_stored_plan(tmp_path):
     d = plan_dict(tmp_path, entries=[{"kind": "matrix"}], trials=4)
     Audit(parse_plan(d), tmp_path / "run", report=False).run()
@@ -194,10 +203,10 @@ def test_bad_inputs_fail_before_any_rollout(tmp_path, mutate, match):
     run = tmp_path / "run"
     with pytest.raises(TvauditError, match=match):
         Audit(parse_plan(d), run, report=False).run()
-    if (run / "store.sqlite").exists():
-        with ResultsStore(run / "store.sqlite") as store:
-            assert store.count() == 0
-    assert not (run / "cells.csv").exists()
+    assert not run.exists()  # nothing written: fix the plan and rerun into the same directory
+    mutate_back = plan_dict(tmp_path, entries=[{"kind": "matrix"}], trials=2)
+    Audit(parse_plan(mutate_back), run, report=False).run()
+    assert (run / "cells.csv").exists()
 
 
 def test_plan_yaml_relative_paths(tmp_path):

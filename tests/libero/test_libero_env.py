@@ -100,6 +100,26 @@ def test_fixture_layout_does_not_depend_on_what_ran_before(backend):
     env.close()
 
 
+def test_same_init_and_actions_replay_bitwise_whatever_ran_before(backend):
+    """Paired comparisons need it: the gripper's integrated command and the fixture layout are reset."""
+    env = backend.make_env("libero_goal", GOAL_T0, 1)
+
+    def episode(k, action, steps):
+        env.init_index = k
+        env.reset()
+        for _ in range(steps):
+            env.step(np.array(action))
+        return env.observe()
+
+    probe = ([0.3, -0.2, 0.1, 0, 0, 0.05, 1.0], 6)  # ends with the gripper closing
+    first = episode(1, *probe)
+    episode(7, [-0.5, 0.5, -0.3, 0.1, 0.2, 0, 1.0], 9)
+    again = episode(1, *probe)
+    for k in first:
+        np.testing.assert_array_equal(first[k], again[k])
+    env.close()
+
+
 def test_opening_the_middle_drawer_is_a_success(backend):
     env = backend.make_env("libero_goal", GOAL_T0, 0)
     env.reset()

@@ -208,23 +208,28 @@ class Audit:
         skills = self._validate(self.src, self.runtime)
         self.skills = skills
         self.sel = plan.selection_indices
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         store_path = self.run_dir / STORE
-        self.store = ResultsStore(store_path)
+        # an existing store is checked (corrupt -> error) and read for cached file hashes; a new run
+        # directory is only created once the whole plan has validated
+        self.store = ResultsStore(store_path, create=False) if store_path.exists() else None
         try:
             plan_json = plan.model_dump(mode="json")
-            stored = self.store.get_meta("plan")
+            stored = self.store.get_meta("plan") if self.store else None
             if stored is not None and stored != plan_json:
                 raise TvauditError(f"{self.run_dir} holds a run of another plan; resume it with `tvaudit resume "
                                    f"{self.run_dir}` or choose a fresh --run-dir")
-            self.store.set_meta("plan", plan_json)
             self.hasher = FileHasher(self.store)
             self.labels: dict[str, str] = {}
             self.errors: dict = {}
-            self.episodes = {e.key: e for e in self.store.episodes()}
+            self.episodes = {e.key: e for e in self.store.episodes()} if self.store else {}
             started = time.time()
             phase_a = self._phase_a_items(skills)
             self._dry_apply(self.runtime, phase_a)
+            if self.store is None:
+                self.run_dir.mkdir(parents=True, exist_ok=True)
+                self.store = ResultsStore(store_path)
+                self.hasher.attach(self.store)
+            self.store.set_meta("plan", plan_json)
             with make_executor(self.executor_kind, self.src.runtime, store_path, self.workers, self.address,
                                resident=self.runtime) as ex:
                 self.executor = ex
@@ -235,7 +240,8 @@ class Audit:
                 self._roll("C held-out+collapse", phase_c)
             summary = self._write_outputs(started)
         finally:
-            self.store.close()
+            if self.store is not None:
+                self.store.close()
         if self.report:
             from tvaudit.report import write_report
 

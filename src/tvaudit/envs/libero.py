@@ -137,6 +137,11 @@ class LiberoEnv(ClosedLoopEnv):
             self._sim.reset()
         finally:
             np.random.set_state(saved)
+        # robosuite's grippers integrate their command across steps and only a hard reset (a new
+        # model) zeroes it: do it here, or the wait steps depend on how the last episode ended
+        for robot in self._sim.env.robots:
+            if robot.has_gripper:
+                robot.gripper.current_action = np.zeros(robot.gripper.dof)
         self._obs = self._sim.set_init_state(self._backend.init_states(self.suite, self.skill)[self.init_index])
         for _ in range(self._backend.wait_steps):
             self._obs, _, _, _ = self._sim.step(NOOP)

@@ -28,6 +28,12 @@ class FileHasher:
         self._store = store
         self._memo: dict[tuple[str, int, int], str] = {}
 
+    def attach(self, store: ResultsStore) -> None:
+        """Persist hashes computed so far (and from now on) in `store`."""
+        self._store = store
+        for key, digest in self._memo.items():
+            store.remember_hash(*key, digest)
+
     def file(self, path: Path) -> str:
         path = Path(path).resolve()
         try:
