@@ -125,3 +125,33 @@ def test_demo_quick_end_to_end(tmp_path):
     assert "<img" in html and "data:image/png;base64" in html
     with ResultsStore(run / "store.sqlite") as s:
         assert s.count() == summary["run"]["episodes_stored"]
+
+
+@pytest.mark.slow
+def test_ctrl_c_leaves_a_resumable_run(tmp_path):
+    d = plan_dict(tmp_path, entries=[{"kind": "matrix"}], trials=5)
+    d["batch_episodes"] = 4
+    d["runtime"]["kwargs"]["step_sleep"] = 0.002
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(yaml.safe_dump(d))
+    run = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([*TVAUDIT, "audit", str(plan), "--run-dir", str(run)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    n, deadline = 0, time.time() + 120
+    while time.time() < deadline and proc.poll() is None and n < 10:
+        time.sleep(0.05)
+        if (run / "store.sqlite").exists():
+            try:
+                with ResultsStore(run / "store.sqlite") as s:
+                    n = s.count()
+            except Exception:  # noqa: BLE001 - the store may be mid-creation
+                n = 0
+    assert proc.poll() is None, "the audit ended before the interrupt; raise step_sleep"
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, out
+    assert "tvaudit resume" in out
+    cli("resume", run)
+    with ResultsStore(run / "store.sqlite") as s:
+        assert s.count() == (1 + 4) * 4 * 5
