@@ -236,7 +236,7 @@ class Audit:
                 self._roll("A matrix+sweep+probes", phase_a)
                 phase_b = self._sweep_control_items()
                 self._roll("B sweep controls", phase_b)
-                phase_c = self._heldout_items() + self._collapse_items()
+                phase_c = self._heldout_items() + self._collapse_items(self._collapse_sets())
                 self._roll("C held-out+collapse", phase_c)
             summary = self._write_outputs(started)
         finally:
@@ -376,14 +376,11 @@ class Audit:
         k_max = min(len(order), ck.max_k or len(order))
         return [order[:k] for k in range(1, k_max + 1)]
 
-    def _collapse_planned(self) -> list[C.Planned]:
+    def _collapse_items(self, sets: list[list[str]]) -> list[Labelled]:
         ck = self._entry("collapse_k")
-        return [C.Planned(f"collapse_k{len(s)}_{'+'.join(s)}", s[0] if len(s) == 1 else None,
-                          C.negate(self.src, s, "collapse_k", alpha_single=ck.alpha_single), tuple(self.skills),
-                          "collapse_k") for s in self._collapse_sets()]
-
-    def _collapse_items(self) -> list[Labelled]:
-        return self._bind(self._collapse_planned(), self.sel)
+        return self._bind([C.Planned(f"collapse_k{len(m)}_{'+'.join(m)}", m[0] if len(m) == 1 else None,
+                                     C.negate(self.src, m, "collapse_k", alpha_single=ck.alpha_single),
+                                     tuple(self.skills), "collapse_k") for m in sets], self.sel)
 
     # outputs ------------------------------------------------------------------
     def _table(self, name: str, items: list[Labelled], baseline_indices) -> list[Cell] | None:
@@ -434,13 +431,15 @@ class Audit:
             summary["heldout"] = []
 
         collapse = []
-        for it in self._collapse_items():
-            s_set = [s for s in self._collapse_sets() if f"collapse_k{len(s)}_{'+'.join(s)}" == it.planned.label][0]
-            tsr = [self._sr(it.condition.condition_id, s, self.sel) for s in s_set]
-            csr = [self._sr(it.condition.condition_id, s, self.sel) for s in self.skills if s not in s_set]
-            collapse.append({"k": len(s_set), "set": s_set, "alpha": it.condition.spec.effective_alpha,
+        sets = self._collapse_sets()
+        collapse_items = self._collapse_items(sets)
+        for members, it in zip(sets, collapse_items, strict=True):
+            cid = it.condition.condition_id
+            collapse.append({"k": len(members), "set": members, "alpha": it.condition.spec.effective_alpha,
                              "label": it.planned.label,
-                             "target_sr": _mean(tsr), "control_sr": _mean(csr)})
+                             "target_sr": _mean([self._sr(cid, m, self.sel) for m in members]),
+                             "control_sr": _mean([self._sr(cid, c, self.sel) for c in self.skills
+                                                  if c not in members])})
         summary["collapse_k"] = collapse
 
         probe_planned = []
@@ -457,7 +456,7 @@ class Audit:
                            "cells": cells})
         summary["probes"] = probes
         non_para = [it for it in probe_items if it.planned.paraphrase is None]
-        self._table("probes.csv", non_para + self._collapse_items(), self.sel)
+        self._table("probes.csv", non_para + collapse_items, self.sel)
 
         # every episode any output counted, so `errors` lists all of them once
         summary["errors"] = sorted(self.errors.values(), key=lambda e: (e["label"], e["skill"], e["init_index"]))
