@@ -202,5 +202,8 @@ def test_one_worker_per_server_claims_and_leases():
             claim_server([s1.url, s2.url], timeout=5)
         a.predict(make_obs(3), INSTR)  # a's requests renew its claim; once idle past the lease it lapses
         time.sleep(0.4)
-        assert RemotePolicy(s1.url, timeout=5, claim=True).owner is not None
+        c = RemotePolicy(s1.url, timeout=5, claim=True)
         RemotePolicy(s1.url, timeout=5).predict(make_obs(3), INSTR)  # unclaimed clients may still query
+        c.close()  # releasing frees the server at once
+        RemotePolicy(s2.url, timeout=5).close()  # closing an unclaimed client releases nothing
+        assert claim_server([s1.url, s2.url], timeout=5).url == s1.url

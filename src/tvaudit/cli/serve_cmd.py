@@ -51,6 +51,7 @@ def serve(
     proprio_projector_class: Annotated[Optional[str], typer.Option(
         "--proprio-projector-class", help="mergevla: module:Class of the proprio projector (default: OFT's).")] = None,
     request_timeout: Annotated[float, typer.Option("--request-timeout", help="Seconds a client may stall.")] = 60.0,
+    lease: Annotated[float, typer.Option("--lease", help="Seconds an idle worker's claim on the server lasts.")] = 120.0,
 ) -> None:
     """Serve a policy so audits in other processes / venvs / machines use it (RemotePolicy)."""
     from tvaudit.policies.protocol import ArraySpec
@@ -70,7 +71,7 @@ def serve(
     metadata = {"family": policy, "checkpoint": str(checkpoint.resolve()), "identity": identity}
     try:
         server = PolicyServer(resident, host=host, port=port, obs_spec=obs_spec, request_timeout=request_timeout,
-                              metadata=metadata)
+                              metadata=metadata, lease_s=lease)
     except OSError as e:
         raise TvauditError(f"cannot listen on {host}:{port} ({e}); pick another --port") from e
     console.print(f"serving {type(resident).__name__} ({policy}, {identity[:19]}...) at {server.url}")

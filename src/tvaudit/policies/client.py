@@ -13,6 +13,7 @@ weights and served ones alike (the rollout runtime's `edit_applier`).
 
 from __future__ import annotations
 
+import atexit
 import http.client
 import socket
 import threading
@@ -96,6 +97,7 @@ class RemotePolicy(EditablePolicy):
         if claim:  # reserve the server for this worker; every later request renews the claim
             self.owner = uuid.uuid4().hex
             self._call("/claim", {})
+            atexit.register(self.close)  # a run stopped with Ctrl-C frees its server at once
 
     # --- Policy ---
 
@@ -171,6 +173,15 @@ class RemotePolicy(EditablePolicy):
             self._conn = None
 
     def close(self) -> None:
+        """Release this client's claim (if any) and close the connection."""
+        if self.owner is not None:
+            self.timeout = min(self.timeout, 5.0)  # at exit, never wait long on a hung server
+            self._drop()
+            try:
+                self._call("/release", {})
+            except TvauditError:
+                pass  # the server is gone or restarted: nothing left to release
+            self.owner = None
         with self._lock:
             self._drop()
 

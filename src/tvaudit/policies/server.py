@@ -12,6 +12,7 @@ Endpoints (msgpack bodies, see protocol.py):
   POST /apply_edit  {spec} -> edit_id      (one edit at a time)
   POST /clear_edit  -> whether an edit was reverted
   POST /claim       {owner} -> reserve the server for one rollout worker (lapses after lease_s idle)
+  POST /release     {owner} -> give the claim up
 
 Edits are server-wide state; every infer names the edit id its client expects,
 so a client never silently gets actions from a policy another client edited.
@@ -93,7 +94,7 @@ class PolicyServer:
         editor: Editor = weights_editor,
         request_timeout: float = 60.0,
         metadata: Mapping[str, Any] | None = None,
-        lease_s: float = 600.0,
+        lease_s: float = 120.0,
     ):
         self.policy = policy
         self.obs_spec = obs_spec if obs_spec is not None else declared_obs_spec(policy)
@@ -180,6 +181,14 @@ class PolicyServer:
             self._owner = (owner, now)
         return True
 
+    def release(self, owner: Any) -> bool:
+        """Give up `owner`'s claim (a client closing); True iff it held the server."""
+        with self._lock:
+            if self._owner is None or self._owner[0] != owner:
+                return False
+            self._owner = None
+        return True
+
     def clear_edit(self) -> bool:
         with self._lock:
             if self._edit is None:
@@ -222,6 +231,7 @@ def _make_handler(server: PolicyServer, request_timeout: float) -> type[BaseHTTP
         "/apply_edit": lambda m: server.apply_edit(m.get("spec")),
         "/clear_edit": lambda m: server.clear_edit(),
         "/claim": lambda m: server.claim(m.get("owner")),
+        "/release": lambda m: server.release(m.get("owner")),
     }
 
     class Handler(BaseHTTPRequestHandler):
