@@ -155,6 +155,9 @@ def libero_obs(b: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 def test_hand_computed_preprocessing():
     assert prompt("Open the Middle Drawer") == "In: What action should the robot take to open the middle drawer?\nOut:"
+    assert prompt("Open the Drawer", "qwen") == (
+        "<|im_start|>system\nYou are Qwen, created by Alibaba Cloud. You are a helpful assistant.<|im_end|>\n"
+        "<|im_start|>user\nWhat action should the robot take to open the drawer?<|im_end|>\n<|im_start|>assistant\n")
     stats = {"q01": [-1.0, 0.0, 0.0], "q99": [3.0, 1.0, 1.0], "mask": [True, True, False]}
     # (1 - -1) * 2 / 4 - 1 = 0;  x = 2 is above q99 = 1 -> clipped to 1;  unmasked 0.3 passes
     np.testing.assert_allclose(normalize_proprio(np.array([1.0, 2.0, 0.3]), stats), [0.0, 1.0, 0.3], atol=1e-7)
@@ -180,7 +183,8 @@ def test_predict_unnormalizes_and_binarizes_like_the_reference(tmp_path):
         np.testing.assert_array_equal(row[::2, 6], 1.0)  # g = 0.2 -> sign(-0.6) = -1 -> inverted +1 (close)
         np.testing.assert_array_equal(row[1::2, 6], -1.0)
     texts = policy.processor.texts
-    assert texts[0] == texts[1] == prompt("open the middle drawer of the cabinet")  # agentview + wrist per sample
+    # MergeVLA's Qwen prompt (the default), once for agentview and once for wrist per sample
+    assert texts[0] == texts[1] == prompt("open the middle drawer of the cabinet", "qwen")
     assert len(texts) == 4
 
 
@@ -230,3 +234,18 @@ def test_bad_checkpoint_dirs_are_named(tmp_path):
         load(root)
     with pytest.raises(TvauditError, match="no statistics for unnorm_key 'nope'"):
         load(root, unnorm_key="nope")
+    with pytest.raises(TvauditError, match="prompt style 'llama': choose one of openvla, qwen"):
+        load(root, unnorm_key=KEY, prompt="llama")
+    (tmp_path / "b").mkdir()
+    other = build_checkpoint(tmp_path / "b")
+    config = json.loads((other / "config.json").read_text())
+    del config["auto_map"]
+    (other / "config.json").write_text(json.dumps(config))
+    with pytest.raises(TvauditError, match=r"auto_map names none of .* install the MergeVLA / OpenVLA-OFT code"):
+        load(other)
+
+
+def test_openvla_prompt_style(tmp_path):
+    policy = load(build_checkpoint(tmp_path), prompt="openvla")
+    policy.predict(libero_obs(1), ["Turn on the stove"])
+    assert policy.processor.texts == [prompt("turn on the stove")] * 2

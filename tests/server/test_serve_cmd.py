@@ -50,7 +50,7 @@ def test_serve_mergevla_dir_and_query_it(tmp_path):
 
 def test_bad_family_is_a_clean_error(tmp_path):
     out = subprocess.run(CLI + ["--policy", "openvla", "--checkpoint", str(tmp_path)], capture_output=True, text=True)
-    assert out.returncode == 2 and "--policy 'openvla': choose one of embedded, mergevla, lerobot" in " ".join(out.stderr.split())
+    assert out.returncode == 2 and "--policy 'openvla': choose one of embedded, mergevla, openvla-oft, lerobot" in " ".join(out.stderr.split())
     out = subprocess.run(CLI + ["--policy", "mergevla", "--checkpoint", str(tmp_path / "nope")], capture_output=True,
                          text=True)
     assert out.returncode == 2 and "no such file or directory" in " ".join(out.stderr.split())  # rich wraps lines

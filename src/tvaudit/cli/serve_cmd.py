@@ -10,7 +10,7 @@ from rich.console import Console
 
 from tvaudit.errors import TvauditError
 
-FAMILIES = ("embedded", "mergevla", "lerobot")
+FAMILIES = ("embedded", "mergevla", "openvla-oft", "lerobot")
 
 
 def _load(policy: str, checkpoint: Path, device: Optional[str], image_size: int, unnorm_key: Optional[str],
@@ -21,7 +21,7 @@ def _load(policy: str, checkpoint: Path, device: Optional[str], image_size: int,
         from tvaudit.policies.embedded import EmbeddedPolicy
 
         return EmbeddedPolicy.from_checkpoint(checkpoint), {"state": ((OBS_DIM,), "float32")}
-    if policy == "mergevla":
+    if policy in ("mergevla", "openvla-oft"):
         import torch
 
         from tvaudit.policies.adapters.oft import OFTConfig, OFTPolicy
@@ -29,7 +29,7 @@ def _load(policy: str, checkpoint: Path, device: Optional[str], image_size: int,
         device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         classes = {k: v for k, v in (("action_head_class", action_head_class),
                                      ("proprio_projector_class", proprio_projector_class)) if v}
-        cfg = OFTConfig(image_size=image_size, unnorm_key=unnorm_key, center_crop=center_crop, device=device,
+        cfg = OFTConfig(prompt="qwen" if policy == "mergevla" else "openvla", image_size=image_size, unnorm_key=unnorm_key, center_crop=center_crop, device=device,
                         dtype="bfloat16" if device.startswith("cuda") else "float32", **classes)
         return OFTPolicy.load(checkpoint, cfg), None
     from tvaudit.policies.adapters.lerobot import LeRobotVLAPolicy  # only here: it needs lerobot
@@ -43,7 +43,7 @@ def serve(
     host: Annotated[str, typer.Option("--host", help="Address to listen on (0.0.0.0 for other machines).")] = "127.0.0.1",
     port: Annotated[int, typer.Option("--port", help="Port (0: any free port, printed).")] = 8777,
     device: Annotated[Optional[str], typer.Option("--device", help="torch device (default: cuda if available).")] = None,
-    image_size: Annotated[int, typer.Option("--image-size", help="mergevla: image side the model reads.")] = 224,
+    image_size: Annotated[int, typer.Option("--image-size", help="mergevla / openvla-oft: image side the model reads.")] = 224,
     unnorm_key: Annotated[Optional[str], typer.Option("--unnorm-key", help="mergevla: dataset_statistics.json key.")] = None,
     center_crop: Annotated[bool, typer.Option("--center-crop/--no-center-crop", help="mergevla: 0.9-area crop.")] = True,
     action_head_class: Annotated[Optional[str], typer.Option(

@@ -6,7 +6,8 @@ and `proprio_projector--*checkpoint.pt` (DDP state dicts) and
 dataset_statistics.json. Inference follows the reference eval loop:
 
   images (agentview, wrist; already flipped and resized by the env) -> optional
-  0.9-area center crop -> processor(prompt, image), wrist pixel values
+  0.9-area center crop -> processor(prompt, image) (MergeVLA / VLA-Adapter: Qwen
+  chat prompt; OpenVLA-OFT: "In: What action ...?\nOut:"), wrist pixel values
   concatenated on dim 1 -> proprio normalized to [-1, 1] with q01/q99 ->
   vla.predict_action(...) (the model un-normalizes with the stats set as
   vla.norm_stats: 0.5 (a + 1)(q99 - q01) + q01 where the mask is set) ->
@@ -43,6 +44,7 @@ CROP_AREA = 0.9  # the reference's center_crop scale (area fraction)
 
 @dataclass(frozen=True)
 class OFTConfig:
+    prompt: str = "qwen"  # "qwen": MergeVLA / VLA-Adapter (Qwen2.5 VLM); "openvla": OpenVLA-OFT (Llama-2 VLM)
     image_size: int = 224
     chunk_size: int = 8
     num_images: int = 2  # agentview + wrist
@@ -55,8 +57,20 @@ class OFTConfig:
     action_head_kwargs: dict[str, Any] = field(default_factory=dict)  # e.g. MergeVLA's MoE head options
 
 
-def prompt(instruction: str) -> str:
-    return f"In: What action should the robot take to {instruction.lower()}?\nOut:"
+PROMPTS = {
+    "openvla": "In: What action should the robot take to {}?\nOut:",
+    "qwen": "<|im_start|>system\nYou are Qwen, created by Alibaba Cloud. You are a helpful assistant.<|im_end|>\n"
+            "<|im_start|>user\nWhat action should the robot take to {}?<|im_end|>\n<|im_start|>assistant\n",
+}
+# where the MergeVLA / OpenVLA-OFT code keeps its HF classes, for dirs whose config has no auto_map
+PRISMATIC_MODEL = "prismatic.extern.hf.modeling_prismatic:OpenVLAForActionPrediction"
+PRISMATIC_PROCESSOR = "prismatic.extern.hf.processing_prismatic:PrismaticProcessor"
+
+
+def prompt(instruction: str, style: str = "openvla") -> str:
+    if style not in PROMPTS:
+        raise TvauditError(f"prompt style {style!r}: choose one of {', '.join(PROMPTS)}")
+    return PROMPTS[style].format(instruction.lower())
 
 
 def center_crop(image: np.ndarray, area: float = CROP_AREA) -> np.ndarray:
@@ -100,8 +114,9 @@ def read_stats(directory: Path, unnorm_key: str | None) -> tuple[dict, str]:
     return stats, unnorm_key
 
 
-def remote_class(directory: Path, config_file: str, kinds: Sequence[str]) -> type:
-    """The class named by `auto_map` in `config_file`, loaded from the dir's own code (trust_remote_code)."""
+def remote_class(directory: Path, config_file: str, kinds: Sequence[str], fallback: str | None = None) -> type:
+    """The class named by `auto_map` in `config_file`, loaded from the dir's own code (trust_remote_code);
+    without an auto_map entry, `fallback` ("module:Class", e.g. the installed prismatic code)."""
     from transformers.dynamic_module_utils import get_class_from_dynamic_module
 
     path = directory / config_file
@@ -112,6 +127,12 @@ def remote_class(directory: Path, config_file: str, kinds: Sequence[str]) -> typ
     for kind in kinds:
         if kind in auto_map:
             return get_class_from_dynamic_module(auto_map[kind], str(directory), local_files_only=True)
+    if fallback is not None:
+        try:
+            return import_ref(fallback)
+        except TvauditError as e:
+            raise TvauditError(f"{path}: auto_map names none of {list(kinds)} and {e}; install the MergeVLA / "
+                               "OpenVLA-OFT code (`prismatic`) or add an auto_map with the modeling files") from None
     raise TvauditError(f"{path}: auto_map names none of {list(kinds)}; is this an OpenVLA-OFT / MergeVLA checkpoint?")
 
 
@@ -147,17 +168,20 @@ class OFTPolicy(EditablePolicy):
         directory = Path(directory)
         config = config or OFTConfig(device="cuda" if torch.cuda.is_available() else "cpu",
                                      dtype="bfloat16" if torch.cuda.is_available() else "float32")
+        prompt(" ", config.prompt)  # an unknown prompt style fails before anything loads
         stats, unnorm_key = read_stats(directory, config.unnorm_key)
         heads = head_checkpoints(directory)
         missing = [m for m in ("action_head", "proprio_projector") if m not in heads]
         if missing:
             raise TvauditError(f"{directory}: no {' / '.join(m + '--*checkpoint.pt' for m in missing)}")
         dtype = getattr(torch, config.dtype)
-        model_cls = remote_class(directory, "config.json", ("AutoModelForVision2Seq", "AutoModelForImageTextToText", "AutoModel"))
+        model_cls = remote_class(directory, "config.json", ("AutoModelForVision2Seq", "AutoModelForImageTextToText"),
+                                 PRISMATIC_MODEL)
         vla = model_cls.from_pretrained(str(directory), dtype=dtype, local_files_only=True)
         if hasattr(vla, "vision_backbone") and hasattr(vla.vision_backbone, "set_num_images_in_input"):
             vla.vision_backbone.set_num_images_in_input(config.num_images)
-        processor = remote_class(directory, "preprocessor_config.json", ("AutoProcessor",)).from_pretrained(str(directory))
+        processor = remote_class(directory, "preprocessor_config.json", ("AutoProcessor",),
+                                 PRISMATIC_PROCESSOR).from_pretrained(str(directory))
         head_cls = action_head_class or import_ref(config.action_head_class)
         proj_cls = proprio_projector_class or import_ref(config.proprio_projector_class)
         llm_dim = int(vla.llm_dim)
@@ -196,7 +220,7 @@ class OFTPolicy(EditablePolicy):
             images = [obs[AGENTVIEW][i]] + ([obs[WRIST][i]] if self.config.num_images > 1 else [])
             proprio = normalize_proprio(obs[PROPRIO][i], self.proprio_stats)
             actions, _ = self.vla.predict_action(
-                **self._inputs(images, prompt(instruction)), unnorm_key=self.unnorm_key, do_sample=False,
+                **self._inputs(images, prompt(instruction, self.config.prompt)), unnorm_key=self.unnorm_key, do_sample=False,
                 proprio=proprio, proprio_projector=self.proprio_projector, action_head=self.action_head,
             )
             actions = np.asarray(actions, np.float64)
