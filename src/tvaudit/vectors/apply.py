@@ -19,6 +19,7 @@ import torch
 
 from tvaudit.errors import TvauditError
 from tvaudit.vectors import registry
+from tvaudit.vectors.blocks import BLOCK, BlockReader, check_finite, edited_blocks
 from tvaudit.vectors.gram import accumulate_gram, sq_norm
 from tvaudit.vectors.hashing import file_hashes
 from tvaudit.vectors.restrict import select_keys
@@ -31,7 +32,6 @@ from tvaudit.vectors.writer import (
     write_json_atomic,
 )
 from tvaudit.weights.source import DictSource, TensorInfo, TensorSource
-from tvaudit.weights.validate import check_finite as _full_check_finite
 from tvaudit.weights.validate import check_same_keys, check_shapes, check_subset
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -41,13 +41,6 @@ def open_source(path: Path) -> TensorSource:
     from tvaudit.weights.layouts import open_checkpoint
 
     return open_checkpoint(Path(path))
-
-
-def check_finite(t: torch.Tensor, key: str, where: str) -> None:
-    """Refuse NaN / inf, with one reduction in the common case (an elementwise mask is ~10x
-    slower on multi-GB checkpoints); the full check runs only to word the error."""
-    if not _finite(t):
-        _full_check_finite(t, key, where)
 
 
 class VectorCache:
@@ -108,7 +101,7 @@ class EditPlan:
     selected: list[str]  # keys whose delta may be non-zero
     delta: Callable[[str], torch.Tensor | None]  # key -> float32 delta (None: unchanged)
     add_to: Callable[[str, torch.Tensor], bool]  # add the delta into a float32 tensor; False if unchanged
-    edited: Callable  # (key, anchor tensor, out dtype, where) -> the edited tensor, out dtype
+    block_terms: Callable  # (key, {id(source): BlockReader}) -> the terms of key's edit, block-wise
     scale: float = 1.0  # rel_norm rescaling applied inside `delta`
     stats: dict = field(default_factory=dict)
 
@@ -198,56 +191,23 @@ def plan_edit(
                 changed = True
         return changed
 
-    def edited(key: str, anchor_t: torch.Tensor, dtype: torch.dtype, where: str) -> torch.Tensor:
-        """The edited tensor in the output dtype. The finiteness check and the arithmetic run
-        chunk by chunk while a chunk is in cache, so the data crosses memory once."""
-        terms: list[tuple[torch.Tensor, float, str | None]] = []
-        if key in sel and delta.weights is not None:
-            for v, tau, w in zip(vectors, read(key, check=False), delta.weights):
-                if tau is not None and w != 0:
-                    terms.append((tau.reshape(-1), float(w * scale), str(v.path)))
-        elif key in sel:
-            d = delta_of(key)  # non-linear operators: the delta, its inputs checked whole
-            if d is not None:
-                terms.append((d.reshape(-1), 1.0, None))
-        if not terms:
-            check_finite(anchor_t, key, where)
-            return anchor_t.to(dtype)
-        flat = anchor_t.reshape(-1)
-        in_place = flat.dtype == torch.float32 == dtype  # a source's tensor is a fresh copy
-        out = flat if in_place else torch.empty(flat.numel(), dtype=dtype)
-        for lo in range(0, flat.numel(), _CHUNK):
-            work = flat[lo : lo + _CHUNK]
-            if not _finite(work):
-                check_finite(anchor_t, key, where)
-            work = work.float()
-            for tau, w, _ in terms:
-                work.add_(tau[lo : lo + _CHUNK], alpha=w)
-            # NaN / inf in a vector reaches the result: one check of the hot chunk covers them all
-            if not _finite(work):
-                for tau, _, path in terms:
-                    check_finite(tau, key, path or "the edit's delta")
-                raise TvauditError(f"{where}: the edit overflows float32 in tensor {key!r}; lower alpha")
-            if not in_place:
-                out[lo : lo + _CHUNK] = work
-        return out.view(anchor_t.shape)
+    def block_terms(key: str, readers: dict[int, BlockReader]) -> list:
+        """(block iterator, weight, source) per term of key's edit, for `edited_blocks`."""
+        if key not in sel:
+            return []
+        if delta.weights is not None:
+            merged: dict[int, list] = {}  # one term per distinct source (a vector may appear twice)
+            for v, w in zip(vectors, delta.weights):
+                if key in v and w != 0:
+                    merged.setdefault(id(v), [v, 0.0])[1] += float(w * scale)
+            return [(readers[id(v)].blocks(key), w, v) for v, w in merged.values()]
+        d = delta_of(key)  # non-linear operators: the whole delta, its inputs checked when read
+        if d is None:
+            return []
+        flat = d.reshape(-1)
+        return [((flat[lo : lo + BLOCK] for lo in range(0, flat.numel(), BLOCK)), 1.0, None)]
 
-    return EditPlan(anchor_keys, selected, delta_of, add_to, edited, scale, stats)
-
-
-# elements per chunk of the streaming pass: 128 KiB of float32 stays in L2, and below torch's
-# parallel grain size (32768) each op runs on one thread: on a loaded machine, thread hand-offs
-# for such memory-bound ops cost more than they gain
-_CHUNK = 1 << 15
-
-
-def _finite(t: torch.Tensor) -> bool:
-    """All entries finite. The sum is non-finite if any entry is (NaN and inf propagate), so one
-    reduction decides the common case; only a non-finite sum (or a sum that overflowed) needs
-    the elementwise test."""
-    if not t.is_floating_point() or not t.numel():
-        return True
-    return bool(torch.isfinite(t.sum())) or bool(torch.isfinite(t).all())
+    return EditPlan(anchor_keys, selected, delta_of, add_to, block_terms, scale, stats)
 
 
 def _rel_norm_scale(spec, selected, read, delta, ref: TensorSource, stats: dict) -> float:
@@ -279,9 +239,9 @@ def _out_dtype(spec: EditSpec, anchor_dtype: torch.dtype) -> torch.dtype:
 def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component_map=None) -> Path:
     """Apply `spec` to its anchor checkpoint and write OUT (+ OUT.manifest.json) atomically.
 
-    Memory: one reused read buffer per input and distinct tensor shape (so about the largest
-    tensor per input, plus the smaller shapes), plus the delta for non-linear operators;
-    the arithmetic itself runs on cache-sized chunks.
+    Memory: plain safetensors inputs are streamed in 4 MiB blocks (a few blocks in memory,
+    whatever the tensor size); other sources cost one reused buffer per distinct tensor
+    shape; non-linear operators (ties, dare, random) also hold the current tensor's delta.
 
     Every check (keys, shapes, components, alpha, existing output) happens before the
     output is created; a non-finite value met while streaming aborts and removes the
@@ -298,10 +258,15 @@ def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component
     pool = BufferPool()
     plan = plan_edit(spec, anchor, vectors, component_map or _component_map(anchor), pool)
     entries = [(k, anchor.info(k).shape, _out_dtype(spec, anchor.info(k).dtype)) for k in plan.keys]
-    with StreamingSafetensorsWriter(out, entries, metadata={"tvaudit_op": spec.op}, force=force) as w:
-        for key, _shape, dtype in entries:
-            # the anchor's buffer is edited in place and written before the next read reuses it
-            w.write(key, plan.edited(key, pool.read(anchor, key), dtype, str(anchor.path)))
+    readers = {id(s): BlockReader(s, pool) for s in [anchor, *sources.values()]}
+    scratch: dict = {}
+    try:
+        with StreamingSafetensorsWriter(out, entries, metadata={"tvaudit_op": spec.op}, force=force) as w:
+            for key, _shape, dtype in entries:
+                w.write_parts(key, edited_blocks(readers[id(anchor)], key, plan.block_terms(key, readers), dtype, scratch))
+    finally:
+        for r in readers.values():
+            r.close()
     inputs = file_hashes([anchor, *sources.values()])  # remembered across edits of the same inputs
     write_json_atomic(manifest_path(out), build_manifest(spec.op, inputs, _manifest_params(spec, plan)))
     return out
