@@ -3,13 +3,13 @@
 The worker keeps the current condition's edit applied across consecutive
 batches of that condition and reverts it (exactly) before the next one, so a
 condition costs one apply and one revert however its episodes are batched.
-Envs are cached by (skill, init index): reset() returns an env to its fixed
-initial state, so reusing it is the same as building it again, minus the cost.
+A batch's envs are closed when it ends: backends keep closed simulators in a
+pool and re-target them (Meta-World, LIBERO), so memory stays at one batch of
+simulators instead of one per (skill, init index) ever seen.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -35,12 +35,10 @@ Batch = tuple[WorkUnit, ...]  # units of one condition, run in one lockstep call
 
 
 class ResidentWorker:
-    def __init__(self, spec: RuntimeSpec, env_cache_size: int = 256, runtime: Runtime | None = None):
+    def __init__(self, spec: RuntimeSpec, runtime: Runtime | None = None):
         self.runtime: Runtime = runtime or spec.build()  # a prebuilt runtime: the in-process executor's
         self._threads = spec.torch_threads
         self._apply = spec.applier()
-        self._env_cache_size = env_cache_size
-        self._envs: OrderedDict[tuple[str, int], ClosedLoopEnv] = OrderedDict()
         self._condition_id: str | None = None
         self._edit = None
 
@@ -60,21 +58,9 @@ class ResidentWorker:
         self._edit = None
         self._condition_id = None
 
-    # envs -------------------------------------------------------------------
-    def _env(self, skill: str, init_index: int) -> ClosedLoopEnv:
-        key = (skill, init_index)
-        if key in self._envs:
-            self._envs.move_to_end(key)
-            return self._envs[key]
-        env = self.runtime.backend.make_env(self.runtime.suite.name, skill, init_index)
-        self._envs[key] = env
-        while len(self._envs) > self._env_cache_size:
-            self._envs.popitem(last=False)[1].close()
-        return env
-
-    def _drop_env(self, skill: str, init_index: int) -> None:
-        env = self._envs.pop((skill, init_index), None)
-        if env is not None:
+    @staticmethod
+    def _close(envs: Sequence[ClosedLoopEnv]) -> None:
+        for env in envs:
             try:
                 env.close()
             except Exception:  # noqa: BLE001 - a broken env may fail to close; it is discarded anyway
@@ -97,19 +83,17 @@ class ResidentWorker:
         assert all(u.condition.condition_id == condition.condition_id for u in batch), "a batch holds one condition"
         self._switch(condition)
         pending = [(u.skill, init, seed) for u in batch for (init, seed) in u.episodes]
-        records: list[EpisodeRecord] = []
+        records: list[EpisodeRecord] = []  # errored attempts are rerun on fresh envs (`make_env` again)
         for attempt in range(1, MAX_ATTEMPTS + 1):
             if not pending:
                 break
-            errored = self._run_attempt(condition, pending, attempt, records, sink, last=attempt == MAX_ATTEMPTS)
-            for skill, init, _ in errored:
-                self._drop_env(skill, init)
-            pending = errored
+            pending = self._run_attempt(condition, pending, attempt, records, sink, last=attempt == MAX_ATTEMPTS)
         return records
 
     def _run_attempt(self, condition, pending, attempt, records, sink, last) -> list[tuple[str, int, int]]:
         suite = self.runtime.suite
-        envs = [self._env(skill, init) for skill, init, _ in pending]
+        backend = self.runtime.backend
+        envs = [backend.make_env(suite.name, skill, init) for skill, init, _ in pending]
         instructions = [suite.skill(skill).prompt(condition.paraphrase) for skill, _, _ in pending]
         errored: list[tuple[str, int, int]] = []
 
@@ -124,13 +108,14 @@ class ResidentWorker:
             if sink is not None:
                 sink(rec)
 
-        run_lockstep(envs, self.runtime.policy, instructions, suite.max_steps, on_done)
+        try:
+            run_lockstep(envs, self.runtime.policy, instructions, suite.max_steps, on_done)
+        finally:
+            self._close(envs)  # an errored episode is retried on a fresh env of the next attempt
         return errored
 
     def close(self) -> None:
         self.revert()
-        while self._envs:
-            self._envs.popitem()[1].close()
 
 
 def run_batches(spec: RuntimeSpec, batches: Sequence[Batch], sink: Callable[[EpisodeRecord], None],
