@@ -12,7 +12,10 @@ from tvaudit.errors import TvauditError
 from tvaudit.rollout.conditions import FileHasher
 from tvaudit.rollout.runtime import Runtime, resolve
 
-BACKENDS = {"metaworld": "tvaudit.envs.metaworld:MetaWorldBackend"}
+BACKENDS = {
+    "metaworld": "tvaudit.envs.metaworld:MetaWorldBackend",
+    "libero": "tvaudit.envs.libero:LiberoBackend",  # needs the libero extra and a policy that reads images
+}
 
 
 def make_backend(name: str):
