@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from libero_tiny import IMAGE, TinyLiberoPolicy
+from libero_tiny import IMAGE, RENDER, TinyLiberoPolicy
 from test_readme_plan import GOAL_SKILLS
 
 from tvaudit.envs.libero import AGENTVIEW, MAX_STEPS, NOOP, PROPRIO, WAIT_STEPS, WRIST, LiberoBackend
@@ -143,8 +143,24 @@ def test_step_limit_and_render_once_per_chunk(backend):
     outcomes = run_lockstep(envs, policy, ["open the middle drawer of the cabinet"] * 2, limit)
     assert [(o.success, o.steps, o.error) for o in outcomes] == [(False, 12, None)] * 2
     assert len(observed) == 2 * (limit // policy.chunk_size)  # one render per env per action chunk
-    for env in envs:
+    for env in envs:  # an ended episode gave its simulator back
+        with pytest.raises(TvauditError, match="after the episode ended"):
+            env.step(np.zeros(7))
         env.close()
+
+
+def test_idle_simulators_are_bounded():
+    b = LiberoBackend(image_size=IMAGE, render_size=RENDER, max_steps={"libero_goal": 1}, max_idle=1)
+    envs = [b.make_env("libero_goal", GOAL_T0, k) for k in (0, 1)]
+    for env in envs:
+        env.reset()
+    assert b.idle_simulators == 0  # both episodes hold one
+    for env in envs:
+        env.step(NOOP)  # the step limit (1) ends each episode
+    assert b.idle_simulators == 1  # the older one was closed
+    envs[0].reset()  # reuses the idle simulator
+    assert b.idle_simulators == 0
+    b.close()
 
 
 def test_a_served_policy_drives_libero_and_edits_revert_exactly(backend):

@@ -11,7 +11,8 @@ the eef quaternion, 2 gripper qpos).
 Cameras are rendered only in observe(), which the lockstep runner calls once
 per action chunk; steps never render. Simulators are pooled per skill and
 reset with hard_reset=False, so an episode reuses a built env (0.2-0.4 s)
-instead of rebuilding it (3-7 s). libero is imported lazily, with MUJOCO_GL
+instead of rebuilding it (6-11 s); an env gives its simulator back when its
+episode ends. libero is imported lazily, with MUJOCO_GL
 defaulting to egl (osmesa when EGL does not work), and an import that asks for
 input() fails instead of blocking.
 """
@@ -26,7 +27,6 @@ import os
 import subprocess
 import sys
 import threading
-from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -117,15 +117,19 @@ def _libero():
 
 
 class LiberoEnv(ClosedLoopEnv):
-    """One skill at init state k; holds a pooled simulator from its first reset() until close()."""
+    """One skill at init state k. It holds a pooled simulator only while an episode runs: from reset()
+    to the first success or the suite's step limit (the two ends the lockstep runner uses), or close().
+    A simulator takes about 0.7 GB, so an audit's cached envs must not each keep one."""
 
     def __init__(self, backend: LiberoBackend, suite: str, skill: str, init_index: int):
         self.suite, self.skill, self.init_index = suite, skill, init_index
         self._backend = backend
         self._sim = None
         self._obs: dict | None = None
+        self._t = 0
 
     def reset(self) -> None:
+        self._t = 0
         if self._sim is None:
             self._sim = self._backend._acquire(self.suite, self.skill)
         # LIBERO re-samples the fixtures' placement (model.body_pos, not in the init state) on every
@@ -146,9 +150,15 @@ class LiberoEnv(ClosedLoopEnv):
         for _ in range(self._backend.wait_steps):
             self._obs, _, _, _ = self._sim.step(NOOP)
 
-    def observe(self) -> dict[str, np.ndarray]:
+    def _check_running(self, what: str) -> None:
         if self._obs is None:
-            raise TvauditError(f"{self.skill}[{self.init_index}]: observe() before reset()")
+            raise TvauditError(f"{self.skill}[{self.init_index}]: {what}() before reset()")
+        if self._sim is None:
+            raise TvauditError(f"{self.skill}[{self.init_index}]: {what}() after the episode ended "
+                               "(success or step limit); reset() first")
+
+    def observe(self) -> dict[str, np.ndarray]:
+        self._check_running("observe")
         b = self._backend
         images = {key: policy_image(self._render(camera), b.image_size) for key, camera in CAMERAS.items()}
         return {**images, PROPRIO: proprio_state(self._obs)}
@@ -163,18 +173,23 @@ class LiberoEnv(ClosedLoopEnv):
         return raw[:: IMAGE_CONVENTION_MAPPING[IMAGE_CONVENTION]]
 
     def step(self, action: np.ndarray) -> bool:
-        if self._obs is None:
-            raise TvauditError(f"{self.skill}[{self.init_index}]: step() before reset()")
+        self._check_running("step")
         a = np.asarray(action, np.float64).reshape(-1)
         if a.shape != (ACTION_DIM,):
             raise TvauditError(f"LIBERO actions are {ACTION_DIM}-d (OSC_POSE delta + gripper), got shape {a.shape}")
         self._obs, _, done, _ = self._sim.step(a)
+        self._t += 1
+        if done or self._t >= self._backend.max_steps[self.suite]:
+            self._give_back()
         return bool(done)
 
-    def close(self) -> None:
+    def _give_back(self) -> None:
         if self._sim is not None:
             self._backend._release(self.suite, self.skill, self._sim)
             self._sim = None
+
+    def close(self) -> None:
+        self._give_back()
         self._obs = None
 
 
@@ -183,21 +198,23 @@ class LiberoBackend(EnvBackend):
 
     image_size: side of the images the policy gets; render_size: side the
     cameras render at (256 in the reference loops, then resized);
-    max_steps: per-suite overrides of MAX_STEPS (recorded in each Suite).
+    max_steps: per-suite overrides of MAX_STEPS (recorded in each Suite);
+    max_idle: simulators kept built between episodes (about 0.7 GB each; the least recently used
+    is closed beyond it). A lockstep batch of n episodes of one skill needs n simulators.
     """
 
     name = "libero"
 
     def __init__(self, image_size: int = 224, render_size: int = 256, max_steps: Mapping[str, int] | None = None,
-                 wait_steps: int = WAIT_STEPS, task_order_index: int = 0, seed: int = 0, pool_size: int = 64):
+                 wait_steps: int = WAIT_STEPS, task_order_index: int = 0, seed: int = 0, max_idle: int = 16):
         unknown = sorted(set(max_steps or {}) - set(MAX_STEPS))
         if unknown:
             raise TvauditError(f"max_steps names unknown LIBERO suites {unknown}; known: {sorted(MAX_STEPS)}")
         self.max_steps = {**MAX_STEPS, **(max_steps or {})}
         self.image_size, self.render_size = int(image_size), int(render_size)
         self.wait_steps, self.task_order_index, self.seed = int(wait_steps), int(task_order_index), int(seed)
-        self._pool_size = pool_size
-        self._pool: dict[tuple[str, str], list] = defaultdict(list)
+        self._max_idle = int(max_idle)
+        self._idle: list[tuple[tuple[str, str], object]] = []  # (suite, skill), simulator; oldest first
         self._lock = threading.Lock()
         self._suites: dict[str, tuple[Suite, object]] = {}
         self._init_states: dict[tuple[str, str], np.ndarray] = {}
@@ -245,9 +262,9 @@ class LiberoBackend(EnvBackend):
 
     def _acquire(self, suite: str, skill: str):
         with self._lock:
-            pool = self._pool[(suite, skill)]
-            if pool:
-                return pool.pop()
+            for i in range(len(self._idle) - 1, -1, -1):
+                if self._idle[i][0] == (suite, skill):
+                    return self._idle.pop(i)[1]
         _, _, OffScreenRenderEnv = _libero()
         # cameras stay declared (so the offscreen context exists) but their observables are off:
         # steps never render; observe() renders on demand
@@ -259,16 +276,19 @@ class LiberoBackend(EnvBackend):
 
     def _release(self, suite: str, skill: str, sim) -> None:
         with self._lock:
-            pool = self._pool[(suite, skill)]
-            if len(pool) < self._pool_size:
-                pool.append(sim)
-                return
-        sim.close()
+            self._idle.append(((suite, skill), sim))
+            evicted = self._idle[: max(0, len(self._idle) - self._max_idle)]
+            del self._idle[: len(evicted)]
+        for _, old in evicted:
+            old.close()
+
+    @property
+    def idle_simulators(self) -> int:
+        return len(self._idle)
 
     def close(self) -> None:
-        """Close every pooled simulator."""
+        """Close every idle simulator."""
         with self._lock:
-            sims = [s for pool in self._pool.values() for s in pool]
-            self._pool.clear()
+            sims, self._idle = [s for _, s in self._idle], []
         for sim in sims:
             sim.close()
