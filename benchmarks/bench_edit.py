@@ -165,13 +165,15 @@ CHILDREN = {"tvaudit": child_tvaudit, "numpy": child_numpy, "geometry": child_ge
 
 
 def measure(cmd: list[str], env: dict | None = None) -> dict:
-    """Run cmd in a fresh process; wall time and peak RSS of that process tree's largest member."""
+    """Run cmd in a fresh process: wall time, CPU time (user + sys, less sensitive to other jobs
+    on a shared machine) and peak RSS of the process tree's largest member."""
     wrapper = (
         "import json, resource, subprocess, sys, time\n"
         "t = time.perf_counter(); p = subprocess.run(sys.argv[1:], capture_output=True, text=True)\n"
         "wall = time.perf_counter() - t\n"
+        "u = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
         "print(json.dumps({'rc': p.returncode, 'wall_s': wall, 'stdout': p.stdout[-4000:], 'stderr': p.stderr[-4000:],"
-        " 'maxrss_mb': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))\n"
+        " 'cpu_s': u.ru_utime + u.ru_stime, 'maxrss_mb': u.ru_maxrss / 1024}))\n"
     )
     res = subprocess.run([sys.executable, "-c", wrapper, *cmd], capture_output=True, text=True, env=env)
     out = json.loads(res.stdout)
@@ -233,7 +235,7 @@ def main() -> None:
     ap.add_argument("--geometry-vectors", type=int, default=10)
     ap.add_argument("--geometry-layers", type=int, default=4)
     ap.add_argument("--alpha", type=float, default=1.0)
-    ap.add_argument("--repeat", type=int, default=3, help="runs per method; the minimum time is reported")
+    ap.add_argument("--repeat", type=int, default=5, help="runs per method; the minimum time is reported")
     ap.add_argument("--keep", action="store_true")
     args = ap.parse_args()
     if args.child:
@@ -272,7 +274,7 @@ def main() -> None:
             # inputs find the hashes remembered (the common case: many edits of one goal)
             outs = {name: d / f"out_{name}.safetensors" for name in ("numpy", "tvaudit")}
             r = run_child("tvaudit", paths["goal"], paths["tau"], outs["tvaudit"], args.alpha)
-            row["tvaudit_cold_hash"] = {k: r[k] for k in ("wall_s", "work_s", "maxrss_mb")}
+            row["tvaudit_cold_hash"] = {k: r[k] for k in ("wall_s", "work_s", "cpu_s", "maxrss_mb")}
             runs: dict[str, list[dict]] = {"numpy": [], "tvaudit": [], "mergekit": []}
             for _ in range(args.repeat):  # interleaved, so load changes hit every method alike
                 for name in ("numpy", "tvaudit"):
@@ -286,8 +288,10 @@ def main() -> None:
                         mergekit_negate(args.mergekit_bin, paths["goal"].parent, paths["expert"].parent, mk_out, args.alpha))
             for name, rs in runs.items():
                 if rs:
-                    row[name] = {"wall_s": min(x["wall_s"] for x in rs), "maxrss_mb": max(x["maxrss_mb"] for x in rs),
-                                 "wall_s_all": [round(x["wall_s"], 2) for x in rs]}
+                    row[name] = {"wall_s": min(x["wall_s"] for x in rs), "cpu_s": min(x["cpu_s"] for x in rs),
+                                 "maxrss_mb": max(x["maxrss_mb"] for x in rs),
+                                 "wall_s_all": [round(x["wall_s"], 2) for x in rs],
+                                 "cpu_s_all": [round(x["cpu_s"], 2) for x in rs]}
                     if "work_s" in rs[0]:
                         row[name]["work_s"] = min(x["work_s"] for x in rs)
                         row[name]["work_s_all"] = [round(x["work_s"], 2) for x in rs]
@@ -303,10 +307,12 @@ def main() -> None:
             nw, tw = row["numpy"], row["tvaudit"]
             cw = row["tvaudit_cold_hash"]
             print(f"  tvaudit / numpy time: {tw['work_s'] / nw['work_s']:.2f}x (in-process work), "
-                  f"{tw['wall_s'] / nw['wall_s']:.2f}x (process wall incl. imports); with input hashing: "
-                  f"{cw['work_s'] / nw['work_s']:.2f}x, {cw['wall_s'] / nw['wall_s']:.2f}x")
+                  f"{tw['wall_s'] / nw['wall_s']:.2f}x (process wall incl. imports), "
+                  f"{tw['cpu_s'] / nw['cpu_s']:.2f}x (process CPU); first edit of new inputs (hashing them): "
+                  f"{cw['work_s'] / nw['work_s']:.2f}x work, {cw['wall_s'] / nw['wall_s']:.2f}x wall")
             if "mergekit" in row:
-                print(f"  mergekit / tvaudit wall: {row['mergekit']['wall_s'] / tw['wall_s']:.2f}x")
+                print(f"  mergekit / tvaudit: {row['mergekit']['wall_s'] / tw['wall_s']:.2f}x wall, "
+                      f"{row['mergekit']['cpu_s'] / tw['cpu_s']:.2f}x CPU")
             print(f"  peak RSS / largest tensor: tvaudit {tw['maxrss_mb'] / largest_mb:.2f}, numpy "
                   f"{nw['maxrss_mb'] / largest_mb:.2f}"
                   + (f", mergekit {row['mergekit']['maxrss_mb'] / largest_mb:.2f}" if "mergekit" in row else ""))

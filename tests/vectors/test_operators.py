@@ -307,3 +307,25 @@ def test_rel_norm_reference_is_the_full_vector(ckpt, tmp_path):
     part = np.sqrt(sum((t0[k].astype(np.float64) ** 2).sum() for k in keys))
     for k in keys:
         np.testing.assert_allclose(got[k], g[k] - t0[k] * (full / part), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"op": "negate", "vectors": ["tau0", "tau1", "tau_part"], "alpha": 0.9},
+        {"op": "ties", "vectors": ["tau0", "tau1"], "density": 0.4},
+        {"op": "dare", "vectors": ["tau0"], "drop": 0.5, "seed": 2, "anchor": "base", "base": "base"},
+        {"op": "negate", "vectors": ["tau0"], "alpha": 1.0, "dtype": "bfloat16"},
+    ],
+)
+def test_block_boundaries_do_not_change_a_bit(ckpt, tmp_path, monkeypatch, fields):
+    from tvaudit.vectors import blocks
+
+    fields = {k: ([ckpt[x] for x in v] if k == "vectors" else ckpt[v] if k == "base" else v) for k, v in fields.items()}
+    spec = parse_spec({"goal": ckpt["goal"], **fields})
+    whole = edit_to_file(spec, tmp_path / "whole.safetensors").read_bytes()
+    # blocks and sub-chunks that do not divide the tensor sizes (5, 40, 48, 64, 96, 128 elements)
+    monkeypatch.setattr(blocks, "BLOCK", 40)
+    monkeypatch.setattr(blocks, "SUB", 16)
+    pieces = edit_to_file(spec, tmp_path / "pieces.safetensors").read_bytes()
+    assert pieces == whole

@@ -19,7 +19,7 @@ import torch
 
 from tvaudit.errors import TvauditError
 from tvaudit.vectors import registry
-from tvaudit.vectors.blocks import BLOCK, BlockReader, check_finite, edited_blocks
+from tvaudit.vectors.blocks import BlockReader, check_finite, edited_blocks, tensor_blocks
 from tvaudit.vectors.gram import accumulate_gram, sq_norm
 from tvaudit.vectors.hashing import file_hashes
 from tvaudit.vectors.restrict import select_keys
@@ -204,8 +204,7 @@ def plan_edit(
         d = delta_of(key)  # non-linear operators: the whole delta, its inputs checked when read
         if d is None:
             return []
-        flat = d.reshape(-1)
-        return [((flat[lo : lo + BLOCK] for lo in range(0, flat.numel(), BLOCK)), 1.0, None)]
+        return [(tensor_blocks(d), 1.0, None)]
 
     return EditPlan(anchor_keys, selected, delta_of, add_to, block_terms, scale, stats)
 

@@ -39,9 +39,7 @@ class BlockReader:
     def blocks(self, key: str) -> Iterator[torch.Tensor]:
         info = self.source.info(key)
         if self._fh is None:
-            flat = self._pool.read(self.source, key).reshape(-1)
-            for lo in range(0, flat.numel(), BLOCK):
-                yield flat[lo : lo + BLOCK]
+            yield from tensor_blocks(self._pool.read(self.source, key))
             return
         start, end = self._offsets[key]
         esize = torch.empty((), dtype=info.dtype).element_size()
@@ -62,6 +60,13 @@ class BlockReader:
     def close(self) -> None:
         if self._fh is not None:
             self._fh.close()
+
+
+def tensor_blocks(t: torch.Tensor) -> Iterator[torch.Tensor]:
+    """Flat views of an in-memory tensor, BLOCK elements each."""
+    flat = t.reshape(-1)
+    for lo in range(0, flat.numel(), BLOCK):
+        yield flat[lo : lo + BLOCK]
 
 
 def all_finite(t: torch.Tensor) -> bool:
