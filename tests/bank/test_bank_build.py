@@ -139,6 +139,8 @@ def test_bad_config_names(tmp_path, monkeypatch):
         build_bank(suite="mt11")
     with pytest.raises(TvauditError, match="known skills"):
         build_bank(config=BankConfig(skills=("reach", "fly")))
+    with pytest.raises(TvauditError, match="bad bank config.*goal"):
+        build_bank(goal="averaged")
     with pytest.raises(TvauditError, match="cannot be 'pretrain'"):
         build_bank(suite="pretrain")
     with pytest.raises(TvauditError, match="is not built"):

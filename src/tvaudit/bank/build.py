@@ -33,7 +33,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from tvaudit.envs.metaworld import PRETRAIN, MetaWorldBackend
 from tvaudit.errors import TvauditError
@@ -141,25 +141,25 @@ class Bank:
 
 def resolve_config(suite: str | None = None, head: str | None = None, config: BankConfig | None = None,
                    goal: str | None = None) -> BankConfig:
-    """`config` (default BankConfig()) with any of suite / head / goal given here replacing its own."""
-    cfg = config or BankConfig()
-    update: dict = {}
-    if suite is not None:
-        update["suite"] = suite
-    if goal is not None:
-        update["goal"] = goal
+    """`config` (default BankConfig()) with any of suite / head / goal given here replacing its own; names checked."""
+    fields = (config or BankConfig()).model_dump()
+    fields.update({k: v for k, v in (("suite", suite), ("goal", goal)) if v is not None})
     if head is not None:
-        update["policy"] = cfg.policy.model_copy(update={"head": head})
-    cfg = BankConfig(**{**cfg.model_dump(), **{k: (v.model_dump() if isinstance(v, BaseModel) else v) for k, v in update.items()}})
+        fields["policy"]["head"] = head
+    try:
+        cfg = BankConfig.model_validate(fields)
+    except ValidationError as e:
+        problems = "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']} (got {err['input']!r})" for err in e.errors())
+        raise TvauditError(f"bad bank config: {problems}") from None
     backend = MetaWorldBackend()
     backend.suite(cfg.suite)
+    if cfg.suite == "pretrain":
+        raise TvauditError("the bank's suite cannot be 'pretrain' (theta_base is trained on it); choose one of: "
+                           + ", ".join(n for n in backend.suites() if n != "pretrain"))
     for s in cfg.skills or ():
         backend.skill(cfg.suite, s)
     for s in cfg.pretrain_skills or ():
         backend.skill("pretrain", s)
-    if cfg.suite == "pretrain":
-        raise TvauditError("the bank's suite cannot be 'pretrain' (theta_base is trained on it); choose one of: "
-                           + ", ".join(n for n in backend.suites() if n != "pretrain"))
     return cfg
 
 
