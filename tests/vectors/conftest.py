@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from safetensors.numpy import load_file as np_load
 from safetensors.torch import save_file
 
 # key -> (shape, goal dtype); int buffers are carried through unchanged

@@ -6,7 +6,6 @@ import json
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -117,4 +116,4 @@ def test_installed_entry_point_prints_clean_error(ckpt, tmp_path):
     assert res.returncode == 2
     assert "alpha must be > 0" in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "o.safetensors").exists()
-    np.testing.assert_equal(res.stdout, "")
+    assert res.stdout == ""

@@ -125,6 +125,8 @@ def test_spec_yaml_paths_are_relative_to_the_file_and_inputs_listed(tmp_path):
     assert spec.inputs() == [d / "g.safetensors", d / "t0.safetensors", d / "t2.safetensors", d / "t1.safetensors"]
     seq = parse_spec({"op": "sequential_negate", "goal": "g", "steps": [{"vector": "a", "alpha": 1}, {"vector": "b", "alpha": 2}]})
     assert [str(x) for x in seq.inputs()] == ["g", "a", "b"]
+    comp = parse_spec({"op": "compose", "goal": "g", "anchor": "base", "base": "b", "vectors": ["a", "a"]})
+    assert [str(x) for x in comp.inputs()] == ["b", "a"]  # the goal is not read by a base-anchored edit
 
 
 def test_edit_to_file_needs_a_goal(ckpt, tmp_path):

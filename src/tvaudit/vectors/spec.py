@@ -28,9 +28,6 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 from tvaudit.errors import TvauditError
 from tvaudit.weights.components import parse_layers
 
-DTYPES = ("float32", "bfloat16", "float16")
-
-
 class _EditBase(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -85,9 +82,10 @@ class _EditBase(BaseModel):
         return getattr(self, "base", None) if self.anchor_kind == "base" else self.goal
 
     def inputs(self) -> list[Path]:
-        """Every file or dir this edit reads (for condition hashes), without duplicates."""
+        """Every file or dir this edit reads (for condition hashes), without duplicates: the
+        anchor (theta_goal, or theta_base for a base-anchored edit) and the vectors."""
         seen: list[Path] = []
-        for p in [self.goal, getattr(self, "base", None), *self.vector_paths()]:
+        for p in [self.anchor_path(), *self.vector_paths()]:
             if p is not None and p not in seen:
                 seen.append(p)
         return seen
