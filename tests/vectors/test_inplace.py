@@ -29,7 +29,8 @@ def snapshot(weights):
 def assert_bitwise(weights, snap):
     for k, v in weights.items():
         assert v.dtype == snap[k].dtype
-        assert torch.equal(v.detach().view(torch.uint8) if v.dim() else v.detach(), snap[k].view(torch.uint8) if v.dim() else snap[k]), k
+        # compare raw bytes: bitwise, and NaN-safe
+        assert torch.equal(v.detach().reshape(-1).view(torch.uint8), snap[k].reshape(-1).view(torch.uint8)), k
 
 
 @pytest.mark.parametrize(
@@ -103,3 +104,18 @@ def test_inplace_refuses_bad_vector_before_touching_weights(ckpt, tmp_path):
     with pytest.raises(TvauditError, match="shape mismatch"):
         apply_inplace(weights, parse_spec({"op": "negate", "vectors": [bad], "alpha": 1.0}))
     assert_bitwise(weights, snap)
+
+
+def test_base_anchored_inplace_keeps_large_integer_buffers_exact(ckpt, tmp_path):
+    from safetensors.torch import save_file
+
+    from .conftest import INT_KEY
+
+    base = load_file(str(ckpt["base"]))
+    base[INT_KEY] = torch.tensor([2**40 + 1, 3, -(2**35) - 7])
+    save_file(base, str(tmp_path / "base_big.safetensors"))
+    _, weights = resident(ckpt)
+    spec = parse_spec({"op": "compose", "anchor": "base", "base": tmp_path / "base_big.safetensors",
+                       "vectors": [ckpt["tau0"]]})
+    with apply_inplace(weights, spec):
+        assert torch.equal(weights[INT_KEY], base[INT_KEY])

@@ -80,7 +80,7 @@ class _CachedSource(TensorSource):
         if key not in self._t:
             t = self.inner.get(key)
             check_finite(t, key, str(self.path))
-            self._t[key] = t.float().to(self.device)
+            self._t[key] = (t.float() if t.is_floating_point() else t).to(self.device)  # ints stay exact
         return self._t[key]
 
     def files(self):
@@ -340,7 +340,7 @@ def apply_inplace(
                 w = weights[key]
                 originals[key] = w.detach().clone()
                 if spec.anchor_kind == "base":
-                    work = anchor.get(key).to(w.device, torch.float32, copy=True)
+                    work = anchor.get(key).to(w.device, torch.float32 if w.is_floating_point() else w.dtype, copy=True)
                     plan.add_to(key, work)
                     w.copy_(work)
                 elif w.dtype == torch.float32:
