@@ -18,7 +18,8 @@ def derive_seed(seed: int, *parts: object) -> int:
 
 def dare(tau: torch.Tensor, drop: float, generator: torch.Generator, rescale: bool = True) -> torch.Tensor:
     """Zero each entry with probability `drop`; survivors times 1/(1-drop) if rescale."""
-    keep = torch.rand(tau.shape, generator=generator) >= drop
+    # masks are drawn on the CPU generator, so a vector cached on a GPU gets the same mask
+    keep = (torch.rand(tau.shape, generator=generator) >= drop).to(tau.device)
     out = tau * keep
     return out.div_(1.0 - drop) if rescale else out
 
