@@ -81,6 +81,19 @@ def test_checkpoint_round_trip_and_live_weights(tmp_path, embeddings):
     np.testing.assert_array_equal(before, policy.predict(obs, texts))
 
 
+@pytest.mark.parametrize("head", ["l1", "discrete", "flow"])
+def test_config_inferred_without_metadata(head, tmp_path):
+    # an edited checkpoint written by another tool may drop the header metadata
+    from safetensors.torch import save_file
+
+    cfg = PolicyConfig(head=head, **{**TINY, "depth": 7}, bins=16)
+    net = init_net(cfg, seed=0)
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp_path / "edited.safetensors"))
+    want = cfg if head == "discrete" else cfg.model_copy(update={"bins": 256})  # bins only shape the discrete head
+    assert read_config(tmp_path / "edited.safetensors") == want
+    EmbeddedPolicy.from_checkpoint(tmp_path / "edited.safetensors")
+
+
 def test_bad_checkpoint(tmp_path):
     from safetensors.torch import save_file
 

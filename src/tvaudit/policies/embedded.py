@@ -193,16 +193,47 @@ def save_checkpoint(net: EmbeddedNet, path: str | Path, metadata: dict[str, str]
     return path
 
 
+def infer_config(shapes: dict[str, tuple[int, ...]]) -> PolicyConfig | None:
+    """The PolicyConfig implied by the tensor shapes (None if they are not this family's).
+
+    Edited checkpoints written by other tools may drop the header metadata; the shapes fix every
+    field except flow_steps, which takes its default.
+    """
+    try:
+        width = shapes["vlm.lang_proj.weight"][0]
+        depth = len({k.split(".")[2] for k in shapes if k.startswith("vlm.blocks.")})
+        proprio = shapes["proprio_projector.fc1.weight"][0]
+        head_in = shapes["action_head.net.0.weight"]
+        out = shapes["action_head.net.4.weight"][0]
+    except KeyError:
+        return None
+    if head_in[1] == width + proprio + ACTION_DIM + 8 and out == ACTION_DIM:
+        head, bins = "flow", 256
+    elif out == ACTION_DIM:
+        head, bins = "l1", 256
+    elif out % ACTION_DIM == 0:
+        head, bins = "discrete", out // ACTION_DIM
+    else:
+        return None
+    return PolicyConfig(head=head, width=width, depth=depth, proprio_width=proprio, head_width=head_in[0], bins=bins)
+
+
 def read_config(path: str | Path) -> PolicyConfig:
+    """The checkpoint's PolicyConfig: from the header metadata, else inferred from the tensor shapes."""
     path = Path(path)
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     except Exception as e:
         raise TvauditError(f"{path}: not a readable safetensors checkpoint ({e})") from e
-    if CONFIG_METADATA_KEY not in meta:
-        raise TvauditError(f"{path}: no {CONFIG_METADATA_KEY!r} in the safetensors metadata; not an embedded-policy checkpoint")
-    return PolicyConfig(**json.loads(meta[CONFIG_METADATA_KEY]))
+    if CONFIG_METADATA_KEY in meta:
+        return PolicyConfig(**json.loads(meta[CONFIG_METADATA_KEY]))
+    cfg = infer_config(shapes)
+    if cfg is None:
+        raise TvauditError(f"{path}: no {CONFIG_METADATA_KEY!r} in the safetensors metadata and the tensors are not "
+                           "an embedded policy's (vlm.*, proprio_projector.*, action_head.*); not an embedded-policy checkpoint")
+    return cfg
 
 
 def load_net(path: str | Path) -> EmbeddedNet:
