@@ -198,7 +198,6 @@ def warm(paths: list[Path]) -> None:
 
 def check_same(a: Path, b: Path, rtol: float = 1e-6) -> float:
     """Max relative difference between two checkpoints (tensor by tensor, all keys)."""
-    import torch
     from safetensors import safe_open
 
     worst = 0.0

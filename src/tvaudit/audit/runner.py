@@ -24,10 +24,8 @@ they are left out of every cell and listed under `errors`.
 from __future__ import annotations
 
 import dataclasses
-import importlib.metadata
 import json
 import os
-import platform
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -40,6 +38,7 @@ from tvaudit.audit.alpha_star import SweepPoint, select_alpha
 from tvaudit.audit.plan import AuditPlan, parse_plan
 from tvaudit.audit.sources import Sources, resolve_sources
 from tvaudit.errors import TvauditError
+from tvaudit.provenance import package_versions
 from tvaudit.rollout.conditions import Condition, FileHasher, make_condition
 from tvaudit.rollout.engine import Engine, Progress, Request
 from tvaudit.rollout.executors import make_executor
@@ -49,8 +48,6 @@ from tvaudit.stats import Cell, Thresholds, summarize, wilson_interval, write_ce
 from tvaudit.stats.intervals import success_rate
 
 STORE = "store.sqlite"
-PACKAGES = ("tvaudit", "torch", "numpy", "safetensors", "pydantic", "metaworld", "mujoco", "scipy", "statsmodels",
-            "ray")
 
 
 @dataclass(frozen=True)
@@ -60,16 +57,6 @@ class Labelled:
     planned: C.Planned
     condition: Condition
     indices: tuple[int, ...]
-
-
-def package_versions() -> dict[str, str | None]:
-    out: dict[str, str | None] = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = None
-    return out
 
 
 def _write_json(path: Path, value: Any) -> None:

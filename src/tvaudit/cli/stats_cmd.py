@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
-from importlib import metadata
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -13,6 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.errors import TvauditError
+from tvaudit.provenance import file_sha256, package_versions
 from tvaudit.report import tables, write_report
 from tvaudit.stats import Thresholds, read_cells, summarize, write_cells
 from tvaudit.stats.files import write_atomic
@@ -72,8 +71,8 @@ def summarize_cmd(
         "command": "tvaudit summarize",
         "seed": seed,
         "n_bootstrap": n_bootstrap,
-        "inputs": {cells_csv.name: _sha256(cells_csv)},
-        "packages": {name: _version(name) for name in ("tvaudit", "numpy", "scipy", "statsmodels", "matplotlib")},
+        "inputs": {cells_csv.name: file_sha256(cells_csv)},
+        "packages": package_versions(),
     }
     console = Console()
     print_summary(summary, console)
@@ -86,17 +85,6 @@ def summarize_cmd(
         write_cells(cells, report_dir / "cells.csv", force=force)
         write_atomic(report_dir / "summary.json", text)
         console.print(f"report: {write_report(report_dir)}")
-
-
-def _version(package: str) -> str | None:
-    try:
-        return metadata.version(package)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def register(app: typer.Typer) -> None:

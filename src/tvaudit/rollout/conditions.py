@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from tvaudit.errors import TvauditError
+from tvaudit.provenance import file_sha256
 from tvaudit.rollout.store import ConditionRow, ResultsStore
 
 
@@ -45,11 +46,7 @@ class FileHasher:
             return self._memo[key]
         cached = self._store.cached_hash(*key) if self._store else None
         if cached is None:
-            h = hashlib.sha256()
-            with open(path, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 22), b""):
-                    h.update(block)
-            cached = h.hexdigest()
+            cached = file_sha256(path)
             if self._store:
                 self._store.remember_hash(*key, cached)
         self._memo[key] = cached

@@ -26,6 +26,7 @@ from safetensors.numpy import load_file, save_file
 from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
 from tvaudit.errors import TvauditError
 from tvaudit.paths import cache_dir
+from tvaudit.provenance import file_sha256
 
 DEMO_INDEX_START = 1000
 FORMAT_VERSION = 1
@@ -39,14 +40,6 @@ class Demos:
     episodes: int  # successful episodes kept
     attempts: int  # episodes tried
     sha256: str  # of the cached file
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _expert_action(expert, obs: np.ndarray) -> np.ndarray:

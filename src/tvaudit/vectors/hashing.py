@@ -8,22 +8,14 @@ is a small sqlite table in tvaudit.paths.cache_dir(); a file whose size, mtime
 
 from __future__ import annotations
 
-import hashlib
 import sqlite3
 from collections.abc import Iterable
 from pathlib import Path
 
 from tvaudit.errors import TvauditError
+from tvaudit.provenance import file_sha256 as _hash
 
 _DB = "sha256-cache.sqlite"
-
-
-def _hash(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _db() -> sqlite3.Connection | None:

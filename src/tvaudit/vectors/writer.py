@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from tvaudit.errors import TvauditError
+from tvaudit.provenance import package_versions
 from tvaudit.weights.source import _ST_DTYPES
 
 _DTYPE_CODES = {v: k for k, v in _ST_DTYPES.items()}
@@ -173,30 +174,13 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 def build_manifest(operator: str, inputs: dict[str, str], params: dict[str, Any]) -> dict[str, Any]:
     """What produced an output: input hashes, operator and its parameters, package versions, time."""
-    import safetensors
-
-    import tvaudit
-
     return {
         "operator": operator,
         "inputs_sha256": inputs,
         "params": params,
-        "versions": {
-            "tvaudit": getattr(tvaudit, "__version__", _dist_version("tvaudit")),
-            "torch": torch.__version__,
-            "safetensors": safetensors.__version__,
-        },
+        "versions": package_versions(),
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-
-
-def _dist_version(name: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(name)
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def _numel(shape: tuple[int, ...]) -> int:

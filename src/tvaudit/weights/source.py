@@ -15,7 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+
 from tvaudit.errors import TvauditError
+from tvaudit.provenance import hash_file_into
 
 _ST_DTYPES = {
     "F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
@@ -75,9 +77,7 @@ class TensorSource(ABC):
         h = hashlib.sha256()
         for f in sorted(self.files()):
             h.update(f.name.encode())
-            with open(f, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 22), b""):
-                    h.update(block)
+            hash_file_into(h, f)
         return h.hexdigest()
 
     def _missing(self, key: str) -> TvauditError:
