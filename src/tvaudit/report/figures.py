@@ -116,7 +116,8 @@ def matrix_heatmap(summary: Summary) -> Figure | None:
     handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME_LABELS[k],
                       **REGIME_STYLE[k]) for k in present]
     handles.append(Rectangle((0, 0), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2, label="target cell"))
-    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=len(handles), frameon=False,
+    # Above the figure: below it, long rotated skill names would run into the legend.
+    fig.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(handles), frameon=False,
                fontsize=8)
     ax_base.set_title("Target x control SR % (target cells outlined; no-edit baseline on top)", fontsize=10)
     return fig
