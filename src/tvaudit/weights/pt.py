@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from tvaudit.errors import TvauditError
-from tvaudit.weights.source import TensorInfo, TensorSource
+from tvaudit.weights.source import SingleFileSource, TensorInfo
 
 # Wrapper prefixes added by training code around the real module names.
 WRAPPER_PREFIXES = ("module.", "_orig_mod.")
@@ -87,7 +87,7 @@ def strip_wrapper_prefixes(state: dict[str, torch.Tensor]) -> dict[str, torch.Te
     return state
 
 
-class PtFile(TensorSource):
+class PtFile(SingleFileSource):
     """One .pt state dict as a TensorSource; loaded on first access, droppable with release()."""
 
     layout = "pt"
@@ -99,15 +99,6 @@ class PtFile(TensorSource):
         self._state: dict[str, torch.Tensor] | None = None  # loaded again on demand, after release()
         del state
 
-    def keys(self) -> list[str]:
-        return sorted(self._info)
-
-    def info(self, key: str) -> TensorInfo:
-        try:
-            return self._info[key]
-        except KeyError:
-            raise self._missing(key) from None
-
     def get(self, key: str) -> torch.Tensor:
         if key not in self._info:
             raise self._missing(key)
@@ -118,9 +109,3 @@ class PtFile(TensorSource):
     def release(self) -> None:
         """Drop the deserialized file; the next get() loads it again."""
         self._state = None
-
-    def files(self) -> list[Path]:
-        return [self.path]
-
-    def __contains__(self, key: str) -> bool:
-        return key in self._info

@@ -114,7 +114,28 @@ def read_safetensors_header(path: Path) -> dict:
     return header
 
 
-class SafetensorsFile(TensorSource):
+class SingleFileSource(TensorSource):
+    """A source backed by one file whose shapes and dtypes are read up front into self._info."""
+
+    _info: dict[str, TensorInfo]
+
+    def keys(self) -> list[str]:
+        return sorted(self._info)
+
+    def info(self, key: str) -> TensorInfo:
+        try:
+            return self._info[key]
+        except KeyError:
+            raise self._missing(key) from None
+
+    def files(self) -> list[Path]:
+        return [self.path]
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._info
+
+
+class SafetensorsFile(SingleFileSource):
     """One .safetensors file.
 
     get() reads the tensor's bytes straight into a fresh tensor (offsets from the
@@ -141,15 +162,6 @@ class SafetensorsFile(TensorSource):
             self._data_start = 8 + struct.unpack("<Q", fh.read(8))[0]
         self._offsets = {k: tuple(v["data_offsets"]) for k, v in header.items()}
 
-    def keys(self) -> list[str]:
-        return sorted(self._info)
-
-    def info(self, key: str) -> TensorInfo:
-        try:
-            return self._info[key]
-        except KeyError:
-            raise self._missing(key) from None
-
     def get(self, key: str) -> torch.Tensor:
         info = self.info(key)
         return self.read_into(key, torch.empty(info.shape, dtype=info.dtype))
@@ -175,12 +187,6 @@ class SafetensorsFile(TensorSource):
                     raise TvauditError(f"{self.path}: truncated while reading {key!r}; re-download or rebuild it")
                 done += n
         return out
-
-    def files(self) -> list[Path]:
-        return [self.path]
-
-    def __contains__(self, key: str) -> bool:
-        return key in self._info
 
 
 class ShardedSafetensors(TensorSource):
