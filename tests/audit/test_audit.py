@@ -218,3 +218,15 @@ def test_plan_yaml_relative_paths(tmp_path):
     plan = load_plan(tmp_path / "plan.yaml")
     assert plan.checkpoints.vectors["s1"] == (tmp_path / "tau_s1.safetensors").resolve()
     assert isinstance(plan, AuditPlan)
+
+
+@pytest.mark.slow
+def test_driver_releases_its_policy_when_workers_hold_their_own(tmp_path):
+    plan = parse_plan(plan_dict(tmp_path, entries=[{"kind": "matrix"}]))
+    local = Audit(plan, tmp_path / "local", report=False)
+    local.run()
+    assert not local.runtime.policy.closed  # the local executor rolls out on the driver's policy
+    pooled = Audit(plan, tmp_path / "process", executor="process", workers=2, report=False)
+    pooled.run()
+    assert pooled.runtime.policy.closed  # e.g. a served policy's claim, free for a worker
+    assert read_cells(tmp_path / "process" / "cells.csv") == read_cells(tmp_path / "local" / "cells.csv")

@@ -94,6 +94,10 @@ class GainPolicy(EditablePolicy):
     def __init__(self, gains: Sequence[float]):
         self.gain = torch.nn.Parameter(torch.tensor(list(gains), dtype=torch.float32), requires_grad=False)
         self.calls = 0  # batched policy calls, for the lockstep test
+        self.closed = False
+
+    def close(self) -> None:
+        self.closed = True
 
     def weights(self):
         return {"head.gain": self.gain.data}

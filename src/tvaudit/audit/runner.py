@@ -212,6 +212,9 @@ class Audit:
             started = time.time()
             phase_a = self._phase_a_items(skills)
             self._dry_apply(self.runtime, phase_a)
+            if self.executor_kind != "local":
+                # the workers build their own policies: a served one's server is free for them
+                self.runtime.policy.close()
             if self.store is None:
                 self.run_dir.mkdir(parents=True, exist_ok=True)
                 self.store = ResultsStore(store_path)

@@ -28,6 +28,9 @@ class Policy(ABC):
     def reset(self) -> None:
         """Forget per-episode state (called before a batch of episodes)."""
 
+    def close(self) -> None:
+        """Release what the policy holds outside this process (a served policy: its server claim)."""
+
 
 class EditablePolicy(Policy):
     @abstractmethod
