@@ -25,6 +25,11 @@ from tvaudit.errors import TvauditError
 SCHEMA_VERSION = 1
 BUSY_TIMEOUT_MS = 60_000
 
+
+def _is_locked(e: sqlite3.OperationalError) -> bool:
+    return "locked" in str(e) or "busy" in str(e)
+
+
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (
     key TEXT PRIMARY KEY,
@@ -105,15 +110,34 @@ class ResultsStore:
         try:
             self._db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_MS / 1000, isolation_level=None)
             self._db.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
-            self._db.execute("PRAGMA journal_mode=WAL")
+            self._enable_wal()
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._check_and_init()
         except sqlite3.DatabaseError as e:
             self._close_quietly()
+            if isinstance(e, sqlite3.OperationalError) and _is_locked(e):
+                raise TvauditError(
+                    f"{self.path}: the results store stayed locked by another process for "
+                    f"{BUSY_TIMEOUT_MS // 1000} s; is another audit of this run directory still running?"
+                ) from e
             raise TvauditError(
                 f"{self.path}: the results store is corrupt or not a tvaudit store ({e}); "
                 "move it away and rerun, or point --run-dir at a fresh directory"
             ) from e
+
+    def _enable_wal(self) -> None:
+        # Switching a new file to WAL needs an exclusive lock that SQLite does not wait for (the busy
+        # timeout does not apply), so two processes opening one new store race here: retry until the
+        # busy timeout.
+        deadline = time.monotonic() + BUSY_TIMEOUT_MS / 1000
+        while True:
+            try:
+                self._db.execute("PRAGMA journal_mode=WAL")
+                return
+            except sqlite3.OperationalError as e:
+                if not _is_locked(e) or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
 
     def _close_quietly(self) -> None:
         try:
