@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 from tvaudit.errors import TvauditError
 from tvaudit.weights.components import parse_layers
 
+
 class _EditBase(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -37,6 +38,12 @@ class _EditBase(BaseModel):
     rel_norm: float | None = None
     norm_ref: int = 0
     dtype: Literal["float32", "bfloat16", "float16"] | None = None
+
+    @field_validator("alpha", check_fields=False)
+    @classmethod
+    def _alpha_positive(cls, v: float | None) -> float | None:
+        # one rule for every operator that has an alpha (None: negate's default from alpha_single)
+        return v if v is None else _positive_alpha(cls.model_fields["op"].default, v)
 
     @field_validator("components", mode="before")
     @classmethod
@@ -171,11 +178,6 @@ class AddSpec(_Vectors):
     op: Literal["add"] = "add"
     alpha: float = 1.0
 
-    @field_validator("alpha")
-    @classmethod
-    def _check(cls, v: float) -> float:
-        return _positive_alpha("add", v)
-
 
 class ComposeSpec(_Anchored):
     """anchor + alpha * (mean or sum of tau_i), anchor theta_goal or theta_base."""
@@ -183,11 +185,6 @@ class ComposeSpec(_Anchored):
     op: Literal["compose"] = "compose"
     how: Literal["mean", "sum"] = "mean"
     alpha: float = 1.0
-
-    @field_validator("alpha")
-    @classmethod
-    def _check(cls, v: float) -> float:
-        return _positive_alpha("compose", v)
 
 
 class TiesSpec(_Anchored):
@@ -198,11 +195,6 @@ class TiesSpec(_Anchored):
     density: float = Field(gt=0, le=1)
     alpha: float = 1.0
     direction: Literal["add", "subtract"] = "add"
-
-    @field_validator("alpha")
-    @classmethod
-    def _check(cls, v: float) -> float:
-        return _positive_alpha("ties", v)
 
 
 class DareSpec(_Anchored):
@@ -218,11 +210,6 @@ class DareSpec(_Anchored):
     alpha: float = 1.0
     direction: Literal["add", "subtract"] = "add"
 
-    @field_validator("alpha")
-    @classmethod
-    def _check(cls, v: float) -> float:
-        return _positive_alpha("dare", v)
-
 
 class ProjectSpec(_Vectors):
     """Projected multi-negation theta_goal - alpha * sum_t P(tau_t).
@@ -237,11 +224,6 @@ class ProjectSpec(_Vectors):
     retain: tuple[Path, ...] = ()
     alpha: float = 1.0
     direction: Literal["add", "subtract"] = "subtract"
-
-    @field_validator("alpha")
-    @classmethod
-    def _check(cls, v: float) -> float:
-        return _positive_alpha("project", v)
 
     @model_validator(mode="after")
     def _check_mode(self):
@@ -266,11 +248,6 @@ class RandomSpec(_EditBase):
     alpha: float = 1.0
     match: Literal["global", "per_tensor"] = "global"
     direction: Literal["add", "subtract"] = "subtract"
-
-    @field_validator("alpha")
-    @classmethod
-    def _check(cls, v: float) -> float:
-        return _positive_alpha("random", v)
 
     def vector_paths(self) -> list[Path]:
         return [self.vector]
