@@ -23,7 +23,7 @@ def tiny(cache):
     mp = pytest.MonkeyPatch()
     mp.setenv("TVAUDIT_CACHE", str(cache))
     try:
-        yield build_bank(config=BankConfig.tiny())
+        yield build_bank(config=BankConfig.tiny(), workers=2)  # goal and experts in two spawned processes
     finally:
         mp.undo()
 
@@ -85,7 +85,7 @@ def test_policies_and_weights_keys(tiny):
 @pytest.mark.slow
 def test_second_build_is_a_no_op_and_damage_is_rebuilt(tiny, cache, monkeypatch):
     monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
-    monkeypatch.setattr(build_mod._Builder, "run", lambda self: pytest.fail("rebuilt a cached bank"))
+    monkeypatch.setattr(build_mod._Builder, "run", lambda self, workers: pytest.fail("rebuilt a cached bank"))
     again = build_bank(config=BankConfig.tiny())
     assert again.root == tiny.root and again.manifest == tiny.manifest
     assert load_bank(config=BankConfig.tiny()).root == tiny.root
@@ -103,6 +103,32 @@ def test_second_build_is_a_no_op_and_damage_is_rebuilt(tiny, cache, monkeypatch)
     goal_after = load_file(str(rebuilt.goal))
     for k in goal_before:
         assert torch.equal(goal_before[k], goal_after[k]), k  # CPU training is deterministic for a seed
+
+
+def _metadata(path):
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        return f.metadata()
+
+
+@pytest.mark.slow
+def test_same_bank_for_any_number_of_workers(tiny, tmp_path, monkeypatch):
+    monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path))
+    inline = build_bank(config=BankConfig.tiny(), workers=1)
+    assert inline.root.name == tiny.root.name and inline.root != tiny.root
+    assert inline.manifest["files"].keys() == tiny.manifest["files"].keys()
+    for name in inline.manifest["files"]:
+        if name.endswith(".safetensors"):  # same tensors and metadata (the header's metadata order is not fixed)
+            a, b = load_file(str(inline.root / name)), load_file(str(tiny.root / name))
+            assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+            assert _metadata(inline.root / name) == _metadata(tiny.root / name), name
+        else:
+            assert (inline.root / name).read_bytes() == (tiny.root / name).read_bytes(), name
+    assert inline.manifest["loss"] == tiny.manifest["loss"]
+    assert inline.manifest["dagger_success"] == tiny.manifest["dagger_success"]
+    with pytest.raises(TvauditError, match="workers must be >= 1"):
+        build_bank(config=BankConfig.tiny(), workers=0, force=True)
 
 
 @pytest.mark.slow

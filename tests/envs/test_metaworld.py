@@ -106,3 +106,34 @@ def test_meta_world_cap(backend):
     with pytest.raises(TvauditError, match="500 steps"):
         env.step(np.zeros(4))
     env.close()
+
+
+@pytest.mark.parametrize("skill", ["push", "pick-place"])
+def test_touching_object_matches_meta_world(skill):
+    """The array version bound to the backend's sims agrees with Meta-World's loop at every step of a
+    scripted episode that grasps the object, and the whole trajectory (obs, reward, info) is unchanged."""
+    from metaworld.policies import ENV_POLICY_MAP
+    from metaworld.sawyer_xyz_env import SawyerXYZEnv
+
+    from tvaudit.envs.metaworld import _env_classes
+
+    fast = build_sim(skill, 3)
+    stock = _env_classes()[f"{skill}-v3-goal-observable"](seed=3)
+    assert "touching_object" in vars(fast) and "touching_object" not in vars(stock)
+    expert = ENV_POLICY_MAP[f"{skill}-v3"]()
+    obs_f, _ = fast.reset()
+    obs_s, _ = stock.reset()
+    obj = fast.data.geom("objGeom").id
+    touching = 0
+    for _ in range(120):
+        a = expert.get_action(obs_f)
+        obs_f, r_f, _, _, info_f = fast.step(a)
+        obs_s, r_s, _, _, info_s = stock.step(a)
+        np.testing.assert_array_equal(obs_f, obs_s)
+        assert r_f == r_s and info_f == info_s
+        ours = fast.touching_object(obj)
+        assert ours == SawyerXYZEnv.touching_object(fast, obj)
+        touching += ours
+    assert 20 < touching < 120  # the episode grasps the object, and not from the first step
+    fast.close()
+    stock.close()

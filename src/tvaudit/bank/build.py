@@ -22,10 +22,12 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import multiprocessing
 import os
 import shutil
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -46,6 +48,7 @@ from tvaudit.policies.embedded import (
 )
 from tvaudit.policies.language import InstructionEmbeddings
 from tvaudit.provenance import file_sha256, package_versions
+from tvaudit.rollout.runtime import torch_threads
 from tvaudit.training.bc import TrainSet, train
 from tvaudit.training.dagger import relabel_round
 from tvaudit.training.demos import load_demos
@@ -266,28 +269,25 @@ class _Builder:
         save_checkpoint(net, self.out / "base.safetensors", {"tvaudit.model": "theta_base"})
         self._timed("base", t0)
 
-    def experts(self) -> None:
+    def expert(self, skill: str) -> None:
         from peft import LoraConfig, get_peft_model
 
-        (self.out / "experts").mkdir()
-        (self.out / "dense").mkdir()
-        (self.out / "vectors").mkdir()
-        for i, skill in enumerate(self.skills):
-            t0 = time.perf_counter()
-            data = self._demos(self.cfg.suite, [skill], self.cfg.suite_demos)
-            net = load_net(self.out / "base.safetensors")
-            lora = LoraConfig(r=self.cfg.lora_rank, lora_alpha=self.cfg.lora_alpha, lora_dropout=0.0,
-                              target_modules=LORA_TARGETS, modules_to_save=list(LORA_FULL_MODULES))
-            model = get_peft_model(net, lora)
-            seed = self.cfg.seed + 100 * (i + 1)
-            self.log(f"theta_exp[{skill}]: LoRA r={self.cfg.lora_rank} on {len(data)} samples")
-            self.manifest["loss"][f"expert/{skill}"] = train(model, data, self.cfg.expert_steps, self.cfg.expert_lr, self.cfg.batch_size, seed)
-            self._with_dagger(f"expert/{skill}", model, data, [skill], self.cfg.expert_dagger_steps, self.cfg.expert_lr, seed)
-            model.save_pretrained(str(self.out / "experts" / skill))
-            merged = model.merge_and_unload()
-            save_checkpoint(merged, self.out / "dense" / f"{skill}.safetensors", {"tvaudit.model": f"theta_exp/{skill}"})
-            self._vector(skill)
-            self._timed(f"expert/{skill}", t0)
+        t0 = time.perf_counter()
+        data = self._demos(self.cfg.suite, [skill], self.cfg.suite_demos)
+        net = load_net(self.out / "base.safetensors")
+        lora = LoraConfig(r=self.cfg.lora_rank, lora_alpha=self.cfg.lora_alpha, lora_dropout=0.0,
+                          target_modules=LORA_TARGETS, modules_to_save=list(LORA_FULL_MODULES))
+        seed = self.cfg.seed + 100 * (self.skills.index(skill) + 1)
+        torch.manual_seed(seed)  # PEFT draws lora_A from torch's global RNG: seed it per expert, not per process
+        model = get_peft_model(net, lora)
+        self.log(f"theta_exp[{skill}]: LoRA r={self.cfg.lora_rank} on {len(data)} samples")
+        self.manifest["loss"][f"expert/{skill}"] = train(model, data, self.cfg.expert_steps, self.cfg.expert_lr, self.cfg.batch_size, seed)
+        self._with_dagger(f"expert/{skill}", model, data, [skill], self.cfg.expert_dagger_steps, self.cfg.expert_lr, seed)
+        model.save_pretrained(str(self.out / "experts" / skill))
+        merged = model.merge_and_unload()
+        save_checkpoint(merged, self.out / "dense" / f"{skill}.safetensors", {"tvaudit.model": f"theta_exp/{skill}"})
+        self._vector(skill)
+        self._timed(f"expert/{skill}", t0)
 
     def _vector(self, skill: str) -> None:
         from tvaudit.vectors.taskvector import write_task_vector
@@ -296,22 +296,20 @@ class _Builder:
         write_task_vector(self.out / "experts" / skill, self.out / "base.safetensors", out)
         (self.out / "vectors" / f"{skill}.manifest.json").unlink(missing_ok=True)  # its absolute paths point into the build dir
 
-    def goal(self) -> None:
+    def multitask_goal(self) -> None:
         t0 = time.perf_counter()
-        if self.cfg.goal == "merged":
-            self._merged_goal()
-        else:
-            data = self._demos(self.cfg.suite, self.skills, self.cfg.suite_demos)
-            net = load_net(self.out / "base.safetensors")
-            self.log(f"theta_goal: multitask fine-tune on {len(self.skills)} skills, {len(data)} samples")
-            self.manifest["loss"]["goal"] = train(net, data, self.cfg.goal_steps, self.cfg.goal_lr, self.cfg.batch_size, self.cfg.seed + 7)
-            self._with_dagger("goal", net, data, self.skills, self.cfg.goal_dagger_steps, self.cfg.goal_lr, self.cfg.seed + 7)
-            save_checkpoint(net, self.out / "goal.safetensors", {"tvaudit.model": "theta_goal/multitask"})
+        data = self._demos(self.cfg.suite, self.skills, self.cfg.suite_demos)
+        net = load_net(self.out / "base.safetensors")
+        self.log(f"theta_goal: multitask fine-tune on {len(self.skills)} skills, {len(data)} samples")
+        self.manifest["loss"]["goal"] = train(net, data, self.cfg.goal_steps, self.cfg.goal_lr, self.cfg.batch_size, self.cfg.seed + 7)
+        self._with_dagger("goal", net, data, self.skills, self.cfg.goal_dagger_steps, self.cfg.goal_lr, self.cfg.seed + 7)
+        save_checkpoint(net, self.out / "goal.safetensors", {"tvaudit.model": "theta_goal/multitask"})
         self._timed("goal", t0)
 
-    def _merged_goal(self) -> None:
+    def merged_goal(self) -> None:
         from safetensors.torch import load_file
 
+        t0 = time.perf_counter()
         net = load_net(self.out / "base.safetensors")
         state = net.state_dict()
         for skill in self.skills:
@@ -319,26 +317,80 @@ class _Builder:
                 state[key] += self.cfg.merge_scale * tau.to(state[key].dtype)
         self.log(f"theta_goal: theta_base + {self.cfg.merge_scale} * sum of {len(self.skills)} task vectors")
         save_checkpoint(net, self.out / "goal.safetensors", {"tvaudit.model": "theta_goal/merged"})
+        self._timed("goal", t0)
 
-    def run(self) -> dict:
+    def run(self, workers: int) -> dict:
         t0 = time.perf_counter()
-        self.base()
-        self.experts()  # before the goal: a merged goal is built from the task vectors
-        self.goal()
+        with torch_threads(1):  # one thread per part, however many run at once: the same floats for any `workers`
+            self.base()
+            for sub in ("experts", "dense", "vectors"):
+                (self.out / sub).mkdir()
+            # the parts read their demonstrations from the demo cache: generate them here, once
+            self._demos(self.cfg.suite, self.skills, self.cfg.suite_demos)
+            parts = ([] if self.cfg.goal == "merged" else ["goal"]) + [f"expert:{s}" for s in self.skills]
+            for part in _build_parts(self.cfg, self.out, parts, workers, self.log):
+                for key in PART_KEYS:
+                    self.manifest[key].update(part[key])
+            if self.cfg.goal == "merged":  # from the task vectors the experts wrote
+                self.merged_goal()
+        for key in PART_KEYS:  # one order for any `workers`
+            self.manifest[key] = dict(sorted(self.manifest[key].items()))
         self._timed("total", t0)
         self.manifest["files"] = _file_hashes(self.out)
         (self.out / "manifest.json").write_text(json.dumps(self.manifest, indent=1))
         return self.manifest
 
 
+PART_KEYS = ("loss", "dagger_success", "timing_s")  # what a part adds to the manifest
+
+
+def _build_part(cfg_json: str, out: str, part: str, log: Callable[[str], None] | None = None) -> dict:
+    """One part of a build that needs only theta_base: "goal" (multitask) or "expert:<skill>"; its manifest entries.
+
+    Runs in a worker process (log None: its lines come back under "log") or inline.
+    """
+    lines: list[str] = []
+    builder = _Builder(BankConfig.model_validate_json(cfg_json), Path(out), log or lines.append)
+    with torch_threads(1):
+        if part == "goal":
+            builder.multitask_goal()
+        else:
+            builder.expert(part.removeprefix("expert:"))
+    return {**{key: builder.manifest[key] for key in PART_KEYS}, "log": lines}
+
+
+def _build_parts(cfg: BankConfig, out: Path, parts: list[str], workers: int, log: Callable[[str], None]):
+    """The parts' manifest entries as they finish: inline for one worker, else in spawned processes (spawn: no
+    forked torch or simulator state). The parts are independent and seeded apart, so the result is the same."""
+    if workers == 1:
+        for part in parts:
+            yield _build_part(cfg.model_dump_json(), str(out), part, log)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(parts)), mp_context=ctx) as pool:
+        futures = {pool.submit(_build_part, cfg.model_dump_json(), str(out), p): p for p in parts}
+        log(f"{len(parts)} parts on {min(workers, len(parts))} worker processes: {', '.join(parts)}")
+        for f in as_completed(futures):
+            result = f.result()
+            for line in result.pop("log"):
+                log(line)
+            yield result
+
+
 def build_bank(suite: str | None = None, head: str | None = None, config: BankConfig | None = None, goal: str | None = None,
-               root: Path | None = None, force: bool = False, log: Callable[[str], None] | None = None) -> Bank:
+               root: Path | None = None, force: bool = False, log: Callable[[str], None] | None = None,
+               workers: int | None = None) -> Bank:
     """Build (or find already built) the bank of `config` with suite / head / goal overrides.
 
     Defaults: mt10, the l1 head, the multitask goal. A second call with the same config returns the
-    cached bank at once; a bank whose files do not match its manifest is rebuilt.
+    cached bank at once; a bank whose files do not match its manifest is rebuilt. After theta_base,
+    the experts and the multitask goal train on `workers` processes (default: one per CPU); the
+    bank is the same for any number.
     """
     cfg = resolve_config(suite, head, config, goal)
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    if workers < 1:
+        raise TvauditError(f"workers must be >= 1 (got {workers})")
     path = bank_dir(cfg, root)
     manifest = None if force else _intact(path)
     if manifest is not None:
@@ -351,7 +403,7 @@ def build_bank(suite: str | None = None, head: str | None = None, config: BankCo
     except OSError as e:
         raise TvauditError(f"cannot create the bank directory under {path.parent} ({e}); set TVAUDIT_CACHE to a writable directory") from e
     try:
-        manifest = _Builder(cfg, tmp, log or (lambda _m: None)).run()
+        manifest = _Builder(cfg, tmp, log or (lambda _m: None)).run(workers)
         if path.exists():
             shutil.rmtree(path)  # damaged, or force
         os.replace(tmp, path)

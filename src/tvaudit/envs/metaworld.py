@@ -18,6 +18,7 @@ vector exactly as the constructor does (tests check this against fresh construct
 from __future__ import annotations
 
 import threading
+import types
 import warnings
 from collections import defaultdict
 
@@ -162,7 +163,29 @@ def _env_classes():
 
 def build_sim(skill: str, init_index: int):
     """A Meta-World env of `skill` frozen at the initial state of init index `init_index`."""
-    return _env_classes()[f"{skill}-v3-goal-observable"](seed=init_index)
+    sim = _env_classes()[f"{skill}-v3-goal-observable"](seed=init_index)
+    sim.touching_object = types.MethodType(touching_object, sim)
+    return sim
+
+
+def touching_object(sim, object_geom_id: int) -> bool:
+    """Meta-World's `SawyerXYZEnv.touching_object`, computed on the contact arrays.
+
+    Meta-World loops in Python over `data.contact` structs, about 200 us per call: a third of a
+    push or pick-place step, whose rewards call it every step. Here the same contacts are selected
+    with array masks and their forces summed in the same order, so the result is the same (a test
+    compares the two along scripted episodes); it is bound to the backend's own sims only.
+    """
+    contact = sim.data.contact
+    g1, g2 = contact.geom1, contact.geom2
+    on_object = (g1 == object_geom_id) | (g2 == object_geom_id)
+    force = sim.data.efc_force
+
+    def pad_force(pad_name: str) -> float:
+        pad = sim.data.geom(pad_name).id
+        return sum(force[a] for a in contact.efc_address[on_object & ((g1 == pad) | (g2 == pad))])
+
+    return 0 < pad_force("leftpad_geom") and 0 < pad_force("rightpad_geom")
 
 
 def retarget_sim(sim, init_index: int) -> None:
