@@ -199,3 +199,31 @@ def test_cli_build_info_eval(tiny, cache, monkeypatch):
     assert len(rows) == 6 and {r["model"] for r in rows} == {"goal", "base", "expert"}
     res = runner.invoke(app, ["bank", "eval", "--tiny", "--indices", "5-2"])
     assert res.exit_code != 0 and "need 0 <= a <= b" in str(res.exception)
+
+
+@pytest.mark.slow
+def test_dagger_keeps_the_best_measured_round(tmp_path, monkeypatch):
+    """With the rollout success forced to fall after round 0, the goal keeps its pre-DAgger weights: the same
+    tensors as a bank built with no DAgger training at all; forced to rise, it keeps the trained ones."""
+    monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path))
+    real = build_mod.relabel_round
+
+    def scripted(rates):
+        def relabel(backend, suite, skills, policy, round_, episodes):
+            data, _ = real(backend, suite, skills, policy, round_, episodes)
+            return data, {s: rates[round_] for s in skills}
+        return relabel
+
+    cfg = BankConfig.tiny()
+    no_training = build_bank(config=cfg.model_copy(update={"dagger_rounds": 0}), workers=1)
+    monkeypatch.setattr(build_mod, "relabel_round", scripted([1.0, 0.0]))
+    falls = build_bank(config=cfg, workers=1, force=True)
+    assert falls.manifest["dagger_selected"] == {"goal": 0, "expert/reach": 0, "expert/push": 0}
+    assert falls.manifest["dagger_success"]["goal"] == [{"reach": 1.0, "push": 1.0}, {"reach": 0.0, "push": 0.0}]
+    kept, bc_only = load_file(str(falls.goal)), load_file(str(no_training.goal))
+    assert all(torch.equal(kept[k], bc_only[k]) for k in kept)
+    monkeypatch.setattr(build_mod, "relabel_round", scripted([0.0, 0.5]))
+    rises = build_bank(config=cfg, workers=1, force=True)
+    assert rises.manifest["dagger_selected"]["goal"] == 1
+    trained = load_file(str(rises.goal))
+    assert any(not torch.equal(trained[k], bc_only[k]) for k in trained)

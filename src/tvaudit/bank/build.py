@@ -53,7 +53,7 @@ from tvaudit.training.bc import TrainSet, train
 from tvaudit.training.dagger import relabel_round
 from tvaudit.training.demos import load_demos
 
-BANK_FORMAT = 1
+BANK_FORMAT = 2  # 2: DAgger keeps its best-measured round
 LORA_TARGETS = r"vlm\.(lang_proj|state_proj|blocks\.\d+\.fc[12])"
 LORA_FULL_MODULES = ["action_head", "proprio_projector"]  # fully trained in every expert (modules_to_save)
 
@@ -79,7 +79,7 @@ class BankConfig(BaseModel):
     expert_steps: int = Field(800, ge=1)
     expert_lr: float = 2e-3
     dagger_rounds: int = Field(2, ge=0)
-    dagger_episodes: int = Field(20, ge=1)  # rollouts per skill per round
+    dagger_episodes: int = Field(40, ge=1)  # rollouts per skill per round
     goal_dagger_steps: int = Field(1500, ge=1)
     expert_dagger_steps: int = Field(400, ge=1)
     lora_rank: int = Field(16, ge=1)
@@ -226,7 +226,7 @@ class _Builder:
         self.manifest: dict = {"format": BANK_FORMAT, "config": cfg.model_dump(mode="json"), "key": cfg.key(),
                                "skills": self.skills, "pretrain_skills": self.pretrain, "max_steps": self.suite.max_steps,
                                "seeds": {"init_seed": cfg.init_seed, "seed": cfg.seed}, "demos": {}, "loss": {},
-                               "dagger_success": {}, "timing_s": {}, "versions": package_versions()}
+                               "dagger_success": {}, "dagger_selected": {}, "timing_s": {}, "versions": package_versions()}
 
     def _prompts(self, suite: str, skills: list[str]) -> np.ndarray:
         s = self.backend.suite(suite)
@@ -246,19 +246,30 @@ class _Builder:
 
     def _with_dagger(self, name: str, model: torch.nn.Module, data: TrainSet, skills: list[str], steps: int, lr: float,
                      seed: int) -> None:
-        """Relabel rounds: roll out (a merged copy of) the current model, add expert labels of the states it visits, train on."""
-        rates = []
-        for r in range(self.cfg.dagger_rounds):
+        """DAgger rounds: roll out (a merged copy of) the current model, add the scripted expert's labels of the states
+        it visits, train on. The rollouts (init indices disjoint from 0-39) double as validation: one more round only
+        measures, and the model keeps the weights of its best-measured round (worst skill, then mean), as DAgger
+        returns its best policy on validation; single training runs swing widely on peg-insert-side."""
+        rates, best = [], None
+        for r in range(self.cfg.dagger_rounds + 1):
             snapshot = copy.deepcopy(model)
             net = snapshot.merge_and_unload() if hasattr(snapshot, "peft_config") else snapshot
             policy = EmbeddedPolicy(net, seed=seed, embeddings=self.embeddings)
             new, rate = relabel_round(self.backend, self.cfg.suite, skills, policy, r, self.cfg.dagger_episodes)
+            rates.append(rate)
+            score = (min(rate.values()), float(np.mean(list(rate.values()))))
+            self.log(f"  {name} DAgger round {r}: rollout success {score[1]:.2f} (worst skill {score[0]:.2f})")
+            if best is None or score >= best[0]:  # ties: the later round, trained on more data
+                best = (score, r, copy.deepcopy(model.state_dict()))
+            if r == self.cfg.dagger_rounds:
+                break
             for skill, (states, actions) in new.items():
                 data.extend(skills.index(skill), states, actions)
-            rates.append(rate)
-            self.log(f"  {name} DAgger round {r}: rollout success {np.mean(list(rate.values())):.2f}, {len(data)} samples")
             self.manifest["loss"][f"{name}/dagger{r}"] = train(model, data, steps, lr, self.cfg.batch_size, seed + 1 + r)
+        model.load_state_dict(best[2])
         self.manifest["dagger_success"][name] = rates
+        self.manifest["dagger_selected"][name] = best[1]
+        self.log(f"  {name}: keeps round {best[1]} (its rollouts: worst skill {best[0][0]:.2f}, mean {best[0][1]:.2f})")
 
     def base(self) -> None:
         t0 = time.perf_counter()
@@ -341,7 +352,7 @@ class _Builder:
         return self.manifest
 
 
-PART_KEYS = ("loss", "dagger_success", "timing_s")  # what a part adds to the manifest
+PART_KEYS = ("loss", "dagger_success", "dagger_selected", "timing_s")  # what a part adds to the manifest
 
 
 def _build_part(cfg_json: str, out: str, part: str, log: Callable[[str], None] | None = None) -> dict:

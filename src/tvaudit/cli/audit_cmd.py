@@ -14,8 +14,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from tvaudit.errors import TvauditError
 
 ExecutorOpt = Annotated[str, typer.Option("--executor", help="Where episodes run: local, process or ray.")]
-WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Worker processes / Ray actors (process: 2, "
-                                                                    "ray: one per cluster CPU).")]
+WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Worker processes / Ray actors (process: one "
+                                                                    "per CPU, ray: one per cluster CPU).")]
 AddressOpt = Annotated[Optional[str], typer.Option("--address", help="Ray cluster to join (e.g. auto); default: "
                                                                      "a local Ray.")]
 ThreadsOpt = Annotated[Optional[int], typer.Option("--threads", help="torch threads per rollout worker while it "
@@ -108,7 +108,9 @@ def demo(
     run_dir: RunDirOpt = None,
     quick: Annotated[bool, typer.Option("--quick", help="Tiny bank, two skills, 3 trials per cell (about a minute).")]
     = False,
-    executor: ExecutorOpt = "local",
+    executor: Annotated[Optional[str], typer.Option(
+        "--executor", help="Where episodes run: local, process or ray (default: process, one worker per CPU; "
+                           "local with --quick).")] = None,
     workers: WorkersOpt = None,
     threads: Annotated[int, typer.Option("--threads", help="torch threads per rollout worker (the demo's policy is "
                                                            "small: 1 is fastest).")] = 1,
@@ -118,6 +120,8 @@ def demo(
     from tvaudit.paths import cache_dir
 
     run_dir = run_dir or cache_dir() / "runs" / ("demo-quick" if quick else "demo")
+    # the audit is simulator-bound and its episodes independent: one process per core (the results are the same)
+    executor = executor or ("local" if quick else "process")
     _run(demo_plan(quick), run_dir, executor, workers, None, threads)
 
 

@@ -39,12 +39,16 @@ def _bank(suite: str, head: str, goal: str, tiny: bool, bank_dir: Path | None):
 
 
 def build(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", tiny: TinyOpt = False,
-          force: Annotated[bool, typer.Option("--force", help="Rebuild even if the bank is cached.")] = False) -> None:
+          force: Annotated[bool, typer.Option("--force", help="Rebuild even if the bank is cached.")] = False,
+          workers: Annotated[Optional[int], typer.Option(
+              "--workers", help="Processes for the experts and the goal (default: one per CPU; the bank is the same "
+                                "for any number).")] = None) -> None:
     """Build theta_base, the LoRA experts, their task vectors and theta_goal (cached: a rebuild is a no-op)."""
     from tvaudit.bank import build_bank
 
     console = Console(stderr=True)
-    bank = build_bank(config=_config(suite, head, goal, tiny), force=force, log=lambda m: console.print(m, highlight=False))
+    bank = build_bank(config=_config(suite, head, goal, tiny), force=force, workers=workers,
+                      log=lambda m: console.print(m, highlight=False))
     console.print(f"bank ready ({bank.manifest['timing_s'].get('total', 0):.0f}s to build): {bank.root}", highlight=False)
     typer.echo(str(bank.root))
 

@@ -15,6 +15,7 @@ envs and the same policy batches: a deterministic env gives identical results.
 from __future__ import annotations
 
 import multiprocessing
+import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -83,7 +84,7 @@ class ProcessExecutor(Executor):
     name = "process"
     worker_commits = True
 
-    def __init__(self, runtime: RuntimeSpec, store_path: Path, workers: int = 2):
+    def __init__(self, runtime: RuntimeSpec, store_path: Path, workers: int):
         super().__init__(runtime, store_path)
         if workers < 1:
             raise TvauditError(f"--workers must be >= 1 (got {workers})")
@@ -172,7 +173,7 @@ def make_executor(kind: str, runtime: RuntimeSpec, store_path: Path, workers: in
     if kind == "local":
         return LocalExecutor(runtime, store_path, resident)
     if kind == "process":
-        return ProcessExecutor(runtime, store_path, workers or 2)
+        return ProcessExecutor(runtime, store_path, (os.cpu_count() or 1) if workers is None else workers)
     if kind == "ray":
         return RayExecutor(runtime, store_path, workers, address)
     raise TvauditError(f"unknown executor {kind!r}; choose one of {', '.join(EXECUTORS)}")
