@@ -9,7 +9,10 @@ Built by behaviour cloning as in the paper (MergeVLA recipe, miniature):
 - theta_goal: a full multitask fine-tune of theta_base on every skill of the suite ("multitask"),
   or theta_base + merge_scale * sum_i tau_i ("merged", MergeVLA-style task arithmetic);
 - experts and the multitask goal get DAgger rounds: their own rollouts, relabelled by the scripted
-  expert, join the training data.
+  expert, join the training data; each keeps the weights of its best-measured round.
+
+After theta_base, the experts and the multitask goal are independent parts, trained on worker
+processes (one torch thread each, seeded apart), so a bank is the same for any number of workers.
 
 A bank is keyed by the hash of its BankConfig and built into a temporary directory that is renamed
 into place when complete, so a second build with the same config is a no-op and a crashed build

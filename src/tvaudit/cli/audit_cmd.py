@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from tvaudit.errors import TvauditError
@@ -74,7 +75,7 @@ def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str |
     try:
         with _Bar(console) as bar:
             summary = Audit(plan, run_dir, executor, workers, address, on_progress=bar, torch_threads=threads,
-                            log=lambda m: console.print(f"[dim]{m}[/]", highlight=False)).run()
+                            log=lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False)).run()
     except KeyboardInterrupt:
         n = 0
         if (run_dir / "store.sqlite").exists():

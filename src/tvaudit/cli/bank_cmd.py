@@ -48,7 +48,7 @@ def build(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multi
 
     console = Console(stderr=True)
     bank = build_bank(config=_config(suite, head, goal, tiny), force=force, workers=workers,
-                      log=lambda m: console.print(m, highlight=False))
+                      log=lambda m: console.print(m, highlight=False, markup=False))
     console.print(f"bank ready ({bank.manifest['timing_s'].get('total', 0):.0f}s to build): {bank.root}", highlight=False)
     typer.echo(str(bank.root))
 
@@ -70,7 +70,7 @@ def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "mu
         raise TvauditError(f"{json_out} already exists; remove it or choose another --json path")
     bank = _bank(suite, head, goal, tiny, bank_dir)
     console = Console()
-    rows = evaluate_bank(bank, range(lo, hi + 1), log=lambda m: Console(stderr=True).print(m, highlight=False))
+    rows = evaluate_bank(bank, range(lo, hi + 1), log=lambda m: Console(stderr=True).print(m, highlight=False, markup=False))
     table = Table(title=f"{bank.root.name}: no-edit success, init indices {lo}-{hi}, max {rows[0].max_steps} steps", title_justify="left")
     for col in ("skill", "goal", "base", "expert (own skill)"):
         table.add_column(col, justify="left" if col == "skill" else "right")
