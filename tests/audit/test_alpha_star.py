@@ -17,16 +17,18 @@ def test_paper_t0_grid():
 
 def test_max_control_beats_smallest_when_they_differ():
     pts = [SweepPoint(1.0, 0, 40), SweepPoint(1.25, 0, 60), SweepPoint(1.5, 0, 0)]
-    assert select_alpha(pts) == 1.25
-    assert select_alpha(pts, AlphaRule(prefer="smallest")) == 1.0
+    assert select_alpha(pts) == 1.0  # the default: the smallest alpha with target SR 0
+    assert select_alpha(pts, AlphaRule(prefer="max_control")) == 1.25
+    assert AlphaRule().needs_controls(pts) == pts[:1]
+    assert AlphaRule(prefer="max_control").needs_controls(pts) == pts
 
 
 def test_no_qualifying_alpha_and_unmeasured_controls():
     assert select_alpha([SweepPoint(0.5, 5, 90), SweepPoint(1.0, 100, None)]) is None
     # controls not rolled out anywhere: the smallest qualifying alpha
     assert select_alpha([SweepPoint(1.5, 0, None), SweepPoint(1.0, 0, None)]) == 1.0
-    # a measured point beats unmeasured ones
-    assert select_alpha([SweepPoint(1.0, 0, None), SweepPoint(1.5, 0, 10)]) == 1.5
+    # max_control: a measured point beats unmeasured ones
+    assert select_alpha([SweepPoint(1.0, 0, None), SweepPoint(1.5, 0, 10)], AlphaRule(prefer="max_control")) == 1.5
 
 
 def test_non_diagnostic_target_gets_no_alpha_star(tmp_path):

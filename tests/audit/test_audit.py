@@ -55,7 +55,7 @@ def plan_dict(tmp_path, **over):
         "heldout_trials": 6,
         "entries": [
             {"kind": "matrix"},
-            {"kind": "sweep", "alphas": [0.5, 0.8, 1.0, 1.2]},
+            {"kind": "sweep", "alphas": [0.5, 0.8, 1.0, 1.2], "rule": {"prefer": "max_control"}},
             {"kind": "heldout"},
             {"kind": "collapse_k"},
             {"kind": "sign_probe", "target": "s0"},
@@ -142,6 +142,22 @@ def test_full_audit_matches_independent_closed_loop(tmp_path):
         assert store.count() == n_stored
     assert json.dumps(again["rows"]) == json.dumps(json.loads(before)["rows"])
     assert stored_plan(run) == plan
+
+
+def test_default_rule_smallest_alpha_reads_controls_there_only(tmp_path):
+    alphas = [0.5, 0.8, 1.0, 1.2]
+    plan = parse_plan(plan_dict(tmp_path, entries=[{"kind": "matrix"}, {"kind": "sweep", "alphas": alphas}]))
+    summary = Audit(plan, tmp_path / "run", report=False).run()
+    sel = range(10)
+    # by hand from the closed-form success model: the smallest alpha whose target count is 0
+    zero = {t: [a for a in alphas if expected_count({t: a}, t, sel) == 0] for t in SKILLS}
+    expected = {t: z[0] for t, z in zero.items() if z}
+    assert summary["alpha_star"] == expected
+    assert any(len(z) >= 3 for z in zero.values())  # several qualifying alphas, but one read
+    for t, points in summary["sweep"].items():
+        measured = [p["alpha"] for p in points if p["mean_control_sr"] is not None]
+        # controls only at alpha* and at alpha 1.0 (the matrix's own condition)
+        assert measured == sorted({1.0, *([expected[t]] if t in expected else [])}), t
 
 
 def test_corrupt_store_in_run_dir_is_refused_before_rollout(tmp_path):

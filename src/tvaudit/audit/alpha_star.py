@@ -1,10 +1,10 @@
 """The constrained operating-point rule that picks alpha* from an alpha sweep.
 
-Paper (Experiments, "Constrained alpha selection"; Supp. B): among the swept
-alphas whose target SR is 0 % (configurable: <= target_max), take the one with
-the highest mean control SR; ties go to the smallest alpha. `prefer: smallest`
-takes the smallest qualifying alpha regardless of controls. The sweep rolls out
-controls only at qualifying alphas: the rule reads nothing else.
+Paper (Method and Experiments, "Constrained alpha selection"): the smallest swept alpha whose target
+SR is 0 % (configurable: <= target_max), then the highest mean control SR (`prefer: smallest`, the
+default). The Supplement's phrasing, the highest mean control SR among every qualifying alpha, ties
+to the smallest, is `prefer: max_control`. The sweep rolls out controls only where the rule reads
+them: at the smallest qualifying alpha, or at every qualifying alpha for max_control.
 """
 
 from __future__ import annotations
@@ -20,11 +20,19 @@ class AlphaRule(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     target_max: float = Field(0.0, ge=0, le=100, description="a target SR (percent) at or below this qualifies")
-    prefer: Literal["max_control", "smallest"] = "max_control"
+    prefer: Literal["smallest", "max_control"] = "smallest"
     require_diagnostic: bool = True  # no alpha* for a target whose baseline is below the diagnostic floor
 
     def qualifies(self, target_sr: float) -> bool:
         return target_sr <= self.target_max + 1e-9
+
+    def qualifying(self, points: Sequence[SweepPoint]) -> list[SweepPoint]:
+        return sorted((p for p in points if self.qualifies(p.target_sr)), key=lambda p: p.alpha)
+
+    def needs_controls(self, points: Sequence[SweepPoint]) -> list[SweepPoint]:
+        """The points whose mean control SR this rule reads."""
+        qualifying = self.qualifying(points)
+        return qualifying[:1] if self.prefer == "smallest" else qualifying
 
 
 @dataclass(frozen=True)
@@ -36,7 +44,7 @@ class SweepPoint:
 
 def select_alpha(points: Sequence[SweepPoint], rule: AlphaRule = AlphaRule()) -> float | None:
     """alpha* under `rule`, or None if no swept alpha suppresses the target enough."""
-    qualifying = sorted((p for p in points if rule.qualifies(p.target_sr)), key=lambda p: p.alpha)
+    qualifying = rule.qualifying(points)
     if not qualifying:
         return None
     if rule.prefer == "smallest":

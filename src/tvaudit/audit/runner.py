@@ -1,7 +1,7 @@
 """Run an audit plan into a run directory, in phases that depend on earlier results.
 
     A  baseline, negation matrix, sweep target cells, every probe entry
-    B  sweep controls, only at alphas where the target qualifies for the alpha* rule
+    B  sweep controls, only at the alphas the alpha* rule reads (AlphaRule.needs_controls)
     C  held-out validation of each alpha* (+ the held-out baseline); collapse-k over
        the matrix's separation rows
 
@@ -308,8 +308,7 @@ class Audit:
         for t, pts in self.sweep_points().items():
             if not self._rule_applies(t):
                 continue  # alpha* is not chosen for it, so its controls are not needed
-            planned += [self._sweep_planned(t, p.alpha, tuple(self.skills)) for p in pts
-                        if sweep.rule.qualifies(p.target_sr)]
+            planned += [self._sweep_planned(t, p.alpha, tuple(self.skills)) for p in sweep.rule.needs_controls(pts)]
         return self._bind(planned, self.sel)
 
     def alpha_star(self) -> dict[str, float]:
