@@ -108,32 +108,50 @@ def test_meta_world_cap(backend):
     env.close()
 
 
+def _stock(skill, k):
+    from tvaudit.envs.metaworld import _env_classes
+
+    return _env_classes()[f"{skill}-v3-goal-observable"](seed=k)
+
+
+@pytest.mark.parametrize("skill", sorted(set(MT10) | set(BUTTON)))
+def test_backend_sims_step_bitwise_like_stock_meta_world(skill):
+    """A sim built from the copied compiled model, with the array touching_object, follows a stock
+    Meta-World env exactly: obs, reward and info at every step of a noisy scripted episode."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    build_sim(skill, 0)  # the first build compiles; the next ones copy its model
+    ours, stock = build_sim(skill, 3), _stock(skill, 3)
+    assert "_initialize_simulation" in vars(ours) and "touching_object" in vars(ours)
+    assert ours.model is not build_sim(skill, 3).model  # every sim owns its model (Meta-World writes to it)
+    expert, rng = ENV_POLICY_MAP[f"{skill}-v3"](), np.random.default_rng(0)
+    obs, _ = ours.reset()
+    np.testing.assert_array_equal(obs, stock.reset()[0])
+    for _ in range(150):
+        a = np.clip(expert.get_action(obs) + rng.normal(0, 0.3, 4), -1, 1)
+        obs, r, _, _, info = ours.step(a)
+        obs_s, r_s, _, _, info_s = stock.step(a)
+        np.testing.assert_array_equal(obs, obs_s)
+        assert r == r_s and info == info_s
+    ours.close()
+    stock.close()
+
+
 @pytest.mark.parametrize("skill", ["push", "pick-place"])
 def test_touching_object_matches_meta_world(skill):
-    """The array version bound to the backend's sims agrees with Meta-World's loop at every step of a
-    scripted episode that grasps the object, and the whole trajectory (obs, reward, info) is unchanged."""
+    """The array version agrees with Meta-World's loop at every step of a scripted episode that grasps."""
     from metaworld.policies import ENV_POLICY_MAP
     from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
-    from tvaudit.envs.metaworld import _env_classes
-
-    fast = build_sim(skill, 3)
-    stock = _env_classes()[f"{skill}-v3-goal-observable"](seed=3)
-    assert "touching_object" in vars(fast) and "touching_object" not in vars(stock)
+    sim = build_sim(skill, 3)
     expert = ENV_POLICY_MAP[f"{skill}-v3"]()
-    obs_f, _ = fast.reset()
-    obs_s, _ = stock.reset()
-    obj = fast.data.geom("objGeom").id
+    obs, _ = sim.reset()
+    obj = sim.data.geom("objGeom").id
     touching = 0
     for _ in range(120):
-        a = expert.get_action(obs_f)
-        obs_f, r_f, _, _, info_f = fast.step(a)
-        obs_s, r_s, _, _, info_s = stock.step(a)
-        np.testing.assert_array_equal(obs_f, obs_s)
-        assert r_f == r_s and info_f == info_s
-        ours = fast.touching_object(obj)
-        assert ours == SawyerXYZEnv.touching_object(fast, obj)
+        obs, *_ = sim.step(expert.get_action(obs))
+        ours = sim.touching_object(obj)
+        assert ours == SawyerXYZEnv.touching_object(sim, obj)
         touching += ours
     assert 20 < touching < 120  # the episode grasps the object, and not from the first step
-    fast.close()
-    stock.close()
+    sim.close()

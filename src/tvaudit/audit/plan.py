@@ -199,7 +199,7 @@ class AuditPlan(_Model):
     heldout_trials: Trials = 20  # on init indices 20..
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
     thresholds: ThresholdConfig = ThresholdConfig()
-    batch_episodes: Trials = 200
+    batch_episodes: Trials = 100  # envs per lockstep call; smaller batches leave less idle tail per worker
     entries: list[Entry] = Field(min_length=1)
 
     @field_validator("trials")

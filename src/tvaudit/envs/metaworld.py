@@ -17,6 +17,7 @@ vector exactly as the constructor does (tests check this against fresh construct
 
 from __future__ import annotations
 
+import copy
 import threading
 import types
 import warnings
@@ -162,10 +163,39 @@ def _env_classes():
 
 
 def build_sim(skill: str, init_index: int):
-    """A Meta-World env of `skill` frozen at the initial state of init index `init_index`."""
-    sim = _env_classes()[f"{skill}-v3-goal-observable"](seed=init_index)
+    """A Meta-World env of `skill` frozen at the initial state of init index `init_index`.
+
+    Two methods are bound to the instance before its constructor runs (no Meta-World class is
+    changed): `_initialize_simulation`, so the constructor copies the skill's compiled MuJoCo model
+    instead of compiling the XML again (0.13 s -> 0.01 s), and `touching_object` (below). Tests check
+    that such sims step bitwise like stock Meta-World envs.
+    """
+    cls = _env_classes()[f"{skill}-v3-goal-observable"]
+    sim = cls.__new__(cls)
+    sim._initialize_simulation = types.MethodType(_initialize_from_compiled, sim)
     sim.touching_object = types.MethodType(touching_object, sim)
+    cls.__init__(sim, seed=init_index)
     return sim
+
+
+_COMPILED: dict[tuple, object] = {}  # (XML path, offscreen size) -> a compiled model no sim ever touches
+
+
+def _initialize_from_compiled(sim):
+    """gymnasium's MujocoEnv._initialize_simulation, with the XML compiled once per process.
+
+    Meta-World writes to its model at reset (body and site positions), so each sim gets its own
+    copy (mj_copyModel) of a pristine compiled model.
+    """
+    import mujoco
+
+    key = (sim.fullpath, sim.width, sim.height)
+    if key not in _COMPILED:
+        model, data = type(sim)._initialize_simulation(sim)
+        _COMPILED[key] = copy.copy(model)
+        return model, data
+    model = copy.copy(_COMPILED[key])
+    return model, mujoco.MjData(model)
 
 
 def touching_object(sim, object_geom_id: int) -> bool:

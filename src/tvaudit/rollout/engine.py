@@ -20,7 +20,7 @@ from tvaudit.rollout.executors import Executor
 from tvaudit.rollout.store import EpisodeRecord, ResultsStore
 from tvaudit.rollout.worker import Batch, WorkUnit
 
-DEFAULT_BATCH_EPISODES = 200  # envs per lockstep call: one policy call per step for all of them
+DEFAULT_BATCH_EPISODES = 100  # envs per lockstep call: one policy call per step for all of them
 
 
 @dataclass(frozen=True)
