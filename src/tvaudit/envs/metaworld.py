@@ -10,9 +10,14 @@ Init index k of a skill is Meta-World's fixed initial state for seed k (the stat
 built `env(seed=k)` resets to). Indices 0-19 are the selection split, 20-39 the held-out split;
 demonstrations use indices from 1000 up, so they never overlap.
 
-Building a Meta-World env costs about 0.2 s and a reset about 10 ms, so the backend keeps closed
-simulators per skill and re-targets one to another init index by redrawing its frozen random
-vector exactly as the constructor does (tests check this against fresh construction, bitwise).
+Building a Meta-World env costs about 0.13 s (compiling its XML; 0.02 s once the backend copies an
+already compiled model) and a reset about 10 ms, so the backend keeps closed simulators per skill
+and re-targets one to another init index by redrawing its frozen random vector exactly as the
+constructor does (tests check this against fresh construction, bitwise).
+
+The audit is simulator-bound, and Meta-World spends most of a step in Python; the two shortcuts in
+`build_sim` give the same trajectories, bit for bit, as stock Meta-World envs (tests compare them on
+every mt10 and button skill).
 """
 
 from __future__ import annotations
