@@ -161,3 +161,15 @@ def test_embedding_cache(tmp_path):
     again = InstructionEmbeddings(tmp_path).get(["open the door", "close the door"])
     np.testing.assert_allclose(again, v, atol=1e-6)
     assert np.load(files[0]).shape == (EMBED_DIM,)
+
+
+def test_embedding_does_not_depend_on_its_batch_or_threads(tmp_path):
+    """Encoded together with a longer instruction (padding) or alone under two torch threads: bitwise equal."""
+    short, long = "open the door", "pick up the puck and place it at the goal behind the wall"
+    together = InstructionEmbeddings(tmp_path / "a").get([short, long])
+    torch.set_num_threads(2)
+    try:
+        alone = InstructionEmbeddings(tmp_path / "b").get([short])
+    finally:
+        torch.set_num_threads(1)
+    np.testing.assert_array_equal(together[0], alone[0])

@@ -107,3 +107,11 @@ def test_kill_9_then_resume_loses_and_duplicates_nothing(tmp_path):
     with ResultsStore(killed) as a, ResultsStore(tmp_path / "clean.sqlite") as b:
         assert a.count() == b.count() == 7 * 24
         assert outcomes(a) == outcomes(b)
+
+
+def test_process_workers_must_be_positive(tmp_path):
+    from tvaudit.errors import TvauditError
+
+    spec = RuntimeSpec("rollout.pointmass:build_runtime", {"n_skills": 2})
+    with pytest.raises(TvauditError, match="--workers must be >= 1 \\(got 0\\)"):
+        make_executor("process", spec, tmp_path / "store.sqlite", workers=0)

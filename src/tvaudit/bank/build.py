@@ -56,7 +56,7 @@ from tvaudit.training.bc import TrainSet, train
 from tvaudit.training.dagger import relabel_round
 from tvaudit.training.demos import load_demos
 
-BANK_FORMAT = 2  # 2: DAgger keeps its best-measured round
+BANK_FORMAT = 3  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time
 LORA_TARGETS = r"vlm\.(lang_proj|state_proj|blocks\.\d+\.fc[12])"
 LORA_FULL_MODULES = ["action_head", "proprio_projector"]  # fully trained in every expert (modules_to_save)
 
@@ -229,11 +229,13 @@ class _Builder:
         self.manifest: dict = {"format": BANK_FORMAT, "config": cfg.model_dump(mode="json"), "key": cfg.key(),
                                "skills": self.skills, "pretrain_skills": self.pretrain, "max_steps": self.suite.max_steps,
                                "seeds": {"init_seed": cfg.init_seed, "seed": cfg.seed}, "demos": {}, "loss": {},
-                               "dagger_success": {}, "dagger_selected": {}, "timing_s": {}, "versions": package_versions()}
+                               "dagger_success": {}, "dagger_selected": {}, "embeddings": {}, "timing_s": {}, "versions": package_versions()}
 
     def _prompts(self, suite: str, skills: list[str]) -> np.ndarray:
         s = self.backend.suite(suite)
-        return np.stack([self.embeddings.get([s.skill(k).instruction, *s.skill(k).paraphrases[:3]]) for k in skills])
+        prompts = np.stack([self.embeddings.get([s.skill(k).instruction, *s.skill(k).paraphrases[:3]]) for k in skills])
+        self.manifest["embeddings"][f"{suite}/{','.join(skills)}"] = hashlib.sha256(prompts.tobytes()).hexdigest()
+        return prompts
 
     def _demos(self, suite: str, skills: list[str], episodes: int) -> TrainSet:
         parts = []

@@ -19,6 +19,7 @@ import numpy as np
 from tvaudit.paths import cache_dir
 
 ENCODER_ID = "sentence-transformers/all-MiniLM-L6-v2"
+ENCODING = "one text per call, one torch thread"  # part of the cache key: vectors made otherwise differ in the last bits
 EMBED_DIM = 384
 
 _model = None
@@ -37,6 +38,18 @@ def _encoder():
     return _model
 
 
+def _encode_one(text: str) -> np.ndarray:
+    """One instruction alone, on one torch thread: a batch pads to its longest text and the thread count
+    changes reduction order, either of which moves the last bits; an embedding must not depend on
+    which other instructions happened to be encoded with it, or on the machine's cores, since the
+    bank trained on it (and every result after) would too."""
+    from tvaudit.rollout.runtime import torch_threads
+
+    with torch_threads(1):
+        v = _encoder().encode([text], convert_to_numpy=True, normalize_embeddings=True)[0]
+    return v.astype(np.float32)
+
+
 class InstructionEmbeddings:
     """instruction -> float32[384], memoized in memory and under cache_dir()/embeddings."""
 
@@ -45,7 +58,7 @@ class InstructionEmbeddings:
         self._memo: dict[str, np.ndarray] = {}
 
     def _path(self, text: str) -> Path:
-        return self._root / (hashlib.sha256(f"{ENCODER_ID}\n{text}".encode()).hexdigest()[:32] + ".npy")
+        return self._root / (hashlib.sha256(f"{ENCODER_ID}\n{ENCODING}\n{text}".encode()).hexdigest()[:32] + ".npy")
 
     def _read(self, path: Path) -> np.ndarray | None:
         try:
@@ -64,7 +77,7 @@ class InstructionEmbeddings:
             else:
                 self._memo[t] = v
         if todo:
-            vecs = _encoder().encode(list(todo), convert_to_numpy=True, normalize_embeddings=True).astype(np.float32)
+            vecs = [_encode_one(t) for t in todo]
             self._root.mkdir(parents=True, exist_ok=True)
             for t, v in zip(todo, vecs):
                 tmp = self._path(t).with_suffix(f".tmp{os.getpid()}.npy")
