@@ -136,8 +136,11 @@ def test_ctrl_c_leaves_a_resumable_run(tmp_path):
     plan.write_text(yaml.safe_dump(d))
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    # a shell's background job starts with SIGINT ignored, and the child would inherit that: give it the default,
+    # as a terminal's Ctrl-C finds it
     proc = subprocess.Popen([*TVAUDIT, "audit", str(plan), "--run-dir", str(run)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     n, deadline = 0, time.time() + 120
     while time.time() < deadline and proc.poll() is None and n < 10:
         time.sleep(0.05)
