@@ -172,7 +172,7 @@ def build_sim(skill: str, init_index: int):
 
     Two methods are bound to the instance before its constructor runs (no Meta-World class is
     changed): `_initialize_simulation`, so the constructor copies the skill's compiled MuJoCo model
-    instead of compiling the XML again (0.13 s -> 0.01 s), and `touching_object` (below). Tests check
+    instead of compiling the XML again (0.13 s -> 0.02 s), and `touching_object` (below). Tests check
     that such sims step bitwise like stock Meta-World envs.
     """
     cls = _env_classes()[f"{skill}-v3-goal-observable"]
