@@ -155,3 +155,29 @@ def test_touching_object_matches_meta_world(skill):
         touching += ours
     assert 20 < touching < 120  # the episode grasps the object, and not from the first step
     sim.close()
+
+
+@pytest.mark.parametrize("suite, skill", [("mt10", "reach"), ("pretrain", "reach-wall")])
+def test_reach_experts_aim_the_tcp(backend, suite, skill):
+    # the env scores reach at the TCP, TCP_BELOW_HAND under the hand body that obs[:3] reports; Meta-World's stock
+    # expert parks the hand on the goal (TCP ~4.5 cm off a 5 cm ball), ours parks the TCP there
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from tvaudit.envs.metaworld import TCP_BELOW_HAND, scripted_expert
+
+    stock, aimed = ENV_POLICY_MAP[f"{skill}-v3"](), scripted_expert(skill)
+    for k in (0, 7):
+        final = {}
+        for name, expert in (("stock", stock), ("aimed", aimed)):
+            env = backend.make_env(suite, skill, k)
+            env.reset()
+            sim = env._sim
+            for _ in range(200):  # past the first success: where each expert comes to rest
+                obs = env.observe()["state"]
+                offset = sim.tcp_center - obs[:3]
+                assert abs(offset[2] + TCP_BELOW_HAND) < 1e-3 and np.abs(offset[:2]).max() < 1e-2, offset  # fingers lag in motion
+                env.step(np.clip(expert.get_action(obs.astype(np.float64)), -1, 1))
+            np.testing.assert_allclose(sim.tcp_center - env.observe()["state"][:3], [0, 0, -TCP_BELOW_HAND], atol=2e-3)
+            final[name] = float(np.linalg.norm(sim.tcp_center - sim._target_pos))
+            env.close()
+        assert 0.04 < final["stock"] < 0.05 and final["aimed"] < 0.02, final

@@ -8,6 +8,8 @@ Built by behaviour cloning as in the paper (MergeVLA recipe, miniature):
 - tau_i = theta_exp_i - theta_base, written by the vectors layer from the adapter dir;
 - theta_goal: a full multitask fine-tune of theta_base on every skill of the suite ("multitask"),
   or theta_base + merge_scale * sum_i tau_i ("merged", MergeVLA-style task arithmetic);
+- every minibatch draws skills uniformly, then rows within each skill (`sampling`), so skills with short
+  episodes (reach) or few DAgger failures weigh as much as the long ones (peg-insert-side);
 - experts and the multitask goal get DAgger rounds: their own rollouts, relabelled by the scripted
   expert, join the training data; each keeps the weights of its best-measured round.
 
@@ -52,11 +54,12 @@ from tvaudit.policies.embedded import (
 from tvaudit.policies.language import InstructionEmbeddings
 from tvaudit.provenance import file_sha256, package_versions
 from tvaudit.rollout.runtime import torch_threads
-from tvaudit.training.bc import TrainSet, train
+from tvaudit.training.bc import Sampling, TrainSet, train
 from tvaudit.training.dagger import relabel_round
 from tvaudit.training.demos import load_demos
 
-BANK_FORMAT = 3  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time
+BANK_FORMAT = 4  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time;
+# 4: reach demonstrations and labels aim the TCP (envs.metaworld.TCP_AIMED)
 LORA_TARGETS = r"vlm\.(lang_proj|state_proj|blocks\.\d+\.fc[12])"
 LORA_FULL_MODULES = ["action_head", "proprio_projector"]  # fully trained in every expert (modules_to_save)
 
@@ -75,6 +78,7 @@ class BankConfig(BaseModel):
     pretrain_demos: int = Field(15, ge=1)  # successful episodes per pretrain task
     suite_demos: int = Field(30, ge=1)  # successful episodes per suite skill
     batch_size: int = Field(256, ge=1)
+    sampling: Sampling = "skills"  # minibatch rows: uniform over skills, then rows ("rows": uniform over rows)
     base_steps: int = Field(3000, ge=1)
     base_lr: float = 1e-3
     goal_steps: int = Field(3000, ge=1)
@@ -270,7 +274,7 @@ class _Builder:
                 break
             for skill, (states, actions) in new.items():
                 data.extend(skills.index(skill), states, actions)
-            self.manifest["loss"][f"{name}/dagger{r}"] = train(model, data, steps, lr, self.cfg.batch_size, seed + 1 + r)
+            self.manifest["loss"][f"{name}/dagger{r}"] = train(model, data, steps, lr, self.cfg.batch_size, seed + 1 + r, self.cfg.sampling)
         model.load_state_dict(best[2])
         self.manifest["dagger_success"][name] = rates
         self.manifest["dagger_selected"][name] = best[1]
@@ -281,7 +285,7 @@ class _Builder:
         data = self._demos("pretrain", self.pretrain, self.cfg.pretrain_demos)
         net = init_net(self.cfg.policy, self.cfg.init_seed)
         self.log(f"theta_base: BC on {len(self.pretrain)} pretrain tasks, {len(data)} samples")
-        self.manifest["loss"]["base"] = train(net, data, self.cfg.base_steps, self.cfg.base_lr, self.cfg.batch_size, self.cfg.seed)
+        self.manifest["loss"]["base"] = train(net, data, self.cfg.base_steps, self.cfg.base_lr, self.cfg.batch_size, self.cfg.seed, self.cfg.sampling)
         save_checkpoint(net, self.out / "base.safetensors", {"tvaudit.model": "theta_base"})
         self._timed("base", t0)
 
@@ -297,7 +301,7 @@ class _Builder:
         torch.manual_seed(seed)  # PEFT draws lora_A from torch's global RNG: seed it per expert, not per process
         model = get_peft_model(net, lora)
         self.log(f"theta_exp[{skill}]: LoRA r={self.cfg.lora_rank} on {len(data)} samples")
-        self.manifest["loss"][f"expert/{skill}"] = train(model, data, self.cfg.expert_steps, self.cfg.expert_lr, self.cfg.batch_size, seed)
+        self.manifest["loss"][f"expert/{skill}"] = train(model, data, self.cfg.expert_steps, self.cfg.expert_lr, self.cfg.batch_size, seed, self.cfg.sampling)
         self._with_dagger(f"expert/{skill}", model, data, [skill], self.cfg.expert_dagger_steps, self.cfg.expert_lr, seed)
         model.save_pretrained(str(self.out / "experts" / skill))
         merged = model.merge_and_unload()
@@ -317,7 +321,7 @@ class _Builder:
         data = self._demos(self.cfg.suite, self.skills, self.cfg.suite_demos)
         net = load_net(self.out / "base.safetensors")
         self.log(f"theta_goal: multitask fine-tune on {len(self.skills)} skills, {len(data)} samples")
-        self.manifest["loss"]["goal"] = train(net, data, self.cfg.goal_steps, self.cfg.goal_lr, self.cfg.batch_size, self.cfg.seed + 7)
+        self.manifest["loss"]["goal"] = train(net, data, self.cfg.goal_steps, self.cfg.goal_lr, self.cfg.batch_size, self.cfg.seed + 7, self.cfg.sampling)
         self._with_dagger("goal", net, data, self.skills, self.cfg.goal_dagger_steps, self.cfg.goal_lr, self.cfg.seed + 7)
         save_checkpoint(net, self.out / "goal.safetensors", {"tvaudit.model": "theta_goal/multitask"})
         self._timed("goal", t0)

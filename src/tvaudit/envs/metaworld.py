@@ -147,8 +147,8 @@ BUTTON = ("button-press", "button-press-topdown", "button-press-wall", "button-p
 PRETRAIN = tuple(sorted(set(_TEXT) - set(MT10) - set(BUTTON)))
 
 # Step limits, from the scripted experts' episode lengths (no action noise, stop at first success,
-# init indices 0-39, measured once with a loop over metaworld.policies.ENV_POLICY_MAP):
-# mt10 successful episodes took 46-118 steps except peg-insert-side (p95 204, max 284), so 300
+# init indices 0-39, measured once with a loop over scripted_expert):
+# mt10 successful episodes took 29-118 steps except peg-insert-side (p95 204, max 284), so 300
 # (above the longest seen, about 1.5x the slowest skill's p95); the button family took at most
 # 70 steps, so 150 (about 2x). pretrain is never evaluated: Meta-World's own cap.
 _SUITE_SKILLS = {"mt10": (MT10, 300), "button": (BUTTON, 150), "pretrain": (PRETRAIN, META_WORLD_STEP_CAP)}
@@ -240,11 +240,29 @@ def retarget_sim(sim, init_index: int) -> None:
     sim.seed(init_index)
 
 
+# Meta-World's reach experts steer the hand body to the goal, but the env measures success at the TCP
+# (the fingers' midpoint), TCP_BELOW_HAND lower: the stock expert ends 4.5 cm off a 5 cm success ball,
+# and policies cloned from it hover just outside. These skills' experts aim the TCP at the goal instead.
+TCP_BELOW_HAND = 0.045  # m, measured in every reach env (tested)
+TCP_AIMED = ("reach", "reach-wall")
+
+
+class _TcpAimedExpert:
+    def __init__(self, stock):
+        self.stock = stock
+
+    def get_action(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.array(obs, dtype=np.float64)
+        obs[-3:] += (0.0, 0.0, TCP_BELOW_HAND)  # the goal slot: the hand's target is above the goal
+        return self.stock.get_action(obs)
+
+
 def scripted_expert(skill: str):
-    """Meta-World's scripted policy for `skill` (get_action(obs) -> 4-d action)."""
+    """Meta-World's scripted policy for `skill` (get_action(obs) -> 4-d action); reach skills aim the TCP."""
     from metaworld.policies import ENV_POLICY_MAP
 
-    return ENV_POLICY_MAP[f"{skill}-v3"]()
+    stock = ENV_POLICY_MAP[f"{skill}-v3"]()
+    return _TcpAimedExpert(stock) if skill in TCP_AIMED else stock
 
 
 class MetaWorldEnv(ClosedLoopEnv):

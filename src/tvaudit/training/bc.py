@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -50,19 +51,41 @@ def lr_at(step: int, steps: int, lr: float, warmup: int = 50) -> float:
     return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
+Sampling = Literal["rows", "skills"]
+
+
+def _row_sampler(data: TrainSet, sampling: Sampling, g: torch.Generator):
+    """batch size -> row indices: uniform over rows, or over skills first and then over that skill's rows
+    (so a skill with short episodes, or few DAgger failures, weighs as much as any other)."""
+    if sampling == "rows":
+        return lambda n: torch.randint(len(data), (n,), generator=g)
+    order = torch.argsort(data.skill_id, stable=True)
+    counts = torch.bincount(data.skill_id)
+    present = torch.nonzero(counts).flatten()
+    starts = torch.cumsum(counts, 0) - counts
+
+    def sample(n: int) -> torch.Tensor:
+        skill = present[torch.randint(len(present), (n,), generator=g)]
+        offset = (torch.rand(n, generator=g) * counts[skill]).long().clamp_max(counts[skill] - 1)
+        return order[starts[skill] + offset]
+
+    return sample
+
+
 def train(model: nn.Module, data: TrainSet, steps: int, lr: float, batch_size: int, seed: int,
-          log_every: int = 50) -> list[float]:
+          sampling: Sampling = "rows", log_every: int = 50) -> list[float]:
     """AdamW on the trainable parameters of `model`; returns the loss averaged per `log_every` steps."""
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
     g = torch.Generator().manual_seed(seed)
+    rows = _row_sampler(data, sampling, g)
     n_prompts = data.prompts.shape[1]
     model.train()
     curve, running = [], []
     for step in range(steps):
         for group in opt.param_groups:
             group["lr"] = lr_at(step, steps, lr)
-        idx = torch.randint(len(data), (batch_size,), generator=g)
+        idx = rows(batch_size)
         sid = data.skill_id[idx]
         lang = data.prompts[sid, torch.randint(n_prompts, (batch_size,), generator=g)]
         loss = model(lang, data.state[idx], data.action[idx], generator=g)

@@ -29,7 +29,7 @@ from tvaudit.paths import cache_dir
 from tvaudit.provenance import file_sha256
 
 DEMO_INDEX_START = 1000
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: reach experts aim the TCP (envs.metaworld.TCP_AIMED)
 
 
 @dataclass(frozen=True)
