@@ -209,8 +209,8 @@ def test_dagger_keeps_the_best_measured_round(tmp_path, monkeypatch):
     real = build_mod.relabel_round
 
     def scripted(rates):
-        def relabel(backend, suite, skills, policy, round_, episodes):
-            data, _ = real(backend, suite, skills, policy, round_, episodes)
+        def relabel(backend, suite, skills, policy, round_, episodes, relabel):
+            data, _ = real(backend, suite, skills, policy, round_, episodes, relabel)
             return data, {s: rates[round_] for s in skills}
         return relabel
 

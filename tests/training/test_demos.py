@@ -106,3 +106,30 @@ def test_dagger_relabels_visited_states_with_the_expert(backend):
         env.reset()
         np.testing.assert_array_equal(states[row], env.observe()["state"])
         env.close()
+
+
+def test_dagger_relabel_failed_keeps_only_failed_episodes(backend):
+    # the scripted expert drives button-press (succeeds), nothing drives button-press-wall (fails)
+    from tvaudit.policies.scripted import ScriptedExpertPolicy
+
+    suite = backend.suite("button")
+    expert = ScriptedExpertPolicy(suite)
+    wall = suite.skill("button-press-wall").instruction
+
+    class HalfExpert:
+        chunk_size = 1
+        def reset(self): pass
+        def predict(self, obs, instructions):
+            out = expert.predict(obs, instructions)
+            out[[text == wall for text in instructions]] = 0.0
+            return out
+
+    skills = ["button-press", "button-press-wall"]
+    every, rates = relabel_round(backend, "button", skills, HalfExpert(), 0, episodes=2)
+    failed, rates_f = relabel_round(backend, "button", skills, HalfExpert(), 0, episodes=2, relabel="failed")
+    assert rates == rates_f == {"button-press": 1.0, "button-press-wall": 0.0}
+    assert 0 < len(every["button-press"][0]) < 2 * 150 and failed["button-press"][0].shape == (0, 39)
+    assert failed["button-press"][1].shape == (0, 4)
+    for a, b in zip(every["button-press-wall"], failed["button-press-wall"]):
+        np.testing.assert_array_equal(a, b)
+    assert len(failed["button-press-wall"][0]) == 2 * 150

@@ -10,8 +10,10 @@ Built by behaviour cloning as in the paper (MergeVLA recipe, miniature):
   or theta_base + merge_scale * sum_i tau_i ("merged", MergeVLA-style task arithmetic);
 - every minibatch draws skills uniformly, then rows within each skill (`sampling`), so skills with short
   episodes (reach) or few DAgger failures weigh as much as the long ones (peg-insert-side);
-- experts and the multitask goal get DAgger rounds: their own rollouts, relabelled by the scripted
-  expert, join the training data; each keeps the weights of its best-measured round.
+- experts and the multitask goal get DAgger rounds: their own failed rollouts, relabelled by the
+  scripted expert, join the training data (`dagger_relabel`; relabelling the successful ones as well
+  cost the goal peg-insert-side: its discrete head's rollouts fell from 97% to 50% on it); each
+  keeps the weights of its best-measured round.
 
 After theta_base, the experts and the multitask goal are independent parts, trained on worker
 processes (one torch thread each, seeded apart), so a bank is the same for any number of workers.
@@ -55,11 +57,11 @@ from tvaudit.policies.language import InstructionEmbeddings
 from tvaudit.provenance import file_sha256, package_versions
 from tvaudit.rollout.runtime import torch_threads
 from tvaudit.training.bc import Sampling, TrainSet, train
-from tvaudit.training.dagger import relabel_round
+from tvaudit.training.dagger import Relabel, relabel_round
 from tvaudit.training.demos import load_demos
 
 BANK_FORMAT = 4  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time;
-# 4: reach demonstrations and labels aim the TCP (envs.metaworld.TCP_AIMED)
+# 4: reach experts aim the TCP (envs.metaworld.TCP_AIMED), skill-balanced minibatches, DAgger relabels failed rollouts
 LORA_TARGETS = r"vlm\.(lang_proj|state_proj|blocks\.\d+\.fc[12])"
 LORA_FULL_MODULES = ["action_head", "proprio_projector"]  # fully trained in every expert (modules_to_save)
 
@@ -87,6 +89,7 @@ class BankConfig(BaseModel):
     expert_lr: float = 2e-3
     dagger_rounds: int = Field(2, ge=0)
     dagger_episodes: int = Field(40, ge=1)  # rollouts per skill per round
+    dagger_relabel: Relabel = "failed"  # which rollouts join the data: only the "failed" ones, or "all"
     goal_dagger_steps: int = Field(1500, ge=1)
     expert_dagger_steps: int = Field(400, ge=1)
     lora_rank: int = Field(16, ge=1)
@@ -256,7 +259,7 @@ class _Builder:
     def _with_dagger(self, name: str, model: torch.nn.Module, data: TrainSet, skills: list[str], steps: int, lr: float,
                      seed: int) -> None:
         """DAgger rounds: roll out (a merged copy of) the current model, add the scripted expert's labels of the states
-        it visits, train on. The rollouts (init indices disjoint from 0-39) double as validation: one more round only
+        its rollouts visit (the failed ones, by default), train on. The rollouts (init indices disjoint from 0-39) double as validation: one more round only
         measures, and the model keeps the weights of its best-measured round (worst skill, then mean), as DAgger
         returns its best policy on validation; single training runs swing widely on peg-insert-side."""
         rates, best = [], None
@@ -264,7 +267,8 @@ class _Builder:
             snapshot = copy.deepcopy(model)
             net = snapshot.merge_and_unload() if hasattr(snapshot, "peft_config") else snapshot
             policy = EmbeddedPolicy(net, seed=seed, embeddings=self.embeddings)
-            new, rate = relabel_round(self.backend, self.cfg.suite, skills, policy, r, self.cfg.dagger_episodes)
+            new, rate = relabel_round(self.backend, self.cfg.suite, skills, policy, r, self.cfg.dagger_episodes,
+                                      self.cfg.dagger_relabel)
             rates.append(rate)
             score = (min(rate.values()), float(np.mean(list(rate.values()))))
             self.log(f"  {name} DAgger round {r}: rollout success {score[1]:.2f} (worst skill {score[0]:.2f})")

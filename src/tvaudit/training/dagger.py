@@ -2,7 +2,7 @@
 expert, add them to the training set. Cloned policies drift into states the demonstrations never
 show (compounding error); this puts those states into the data.
 
-Rollouts reuse the lockstep runner through a policy wrapper that records every queried state.
+Rollouts reuse the lockstep runner through an env wrapper that records every state the policy sees.
 Init indices come from a range disjoint from the evaluation splits and the demonstrations.
 """
 
@@ -10,31 +10,40 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 
+from tvaudit.envs.base import ClosedLoopEnv
 from tvaudit.envs.lockstep import run_lockstep
 from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
 from tvaudit.policies.base import Policy
 
+Relabel = Literal["all", "failed"]
+
 DAGGER_INDEX_START = 5000
 
 
-class RecordingPolicy(Policy):
-    """Passes predict through and keeps (instruction, state) of every query."""
+class RecordingEnv(ClosedLoopEnv):
+    """Passes an env through and keeps every state the policy was shown (observe is called once per query)."""
 
-    def __init__(self, inner: Policy):
-        self.inner = inner
-        self.chunk_size = inner.chunk_size
-        self.records: list[tuple[str, np.ndarray]] = []
+    def __init__(self, inner: ClosedLoopEnv):
+        self.inner, self.skill, self.init_index = inner, inner.skill, inner.init_index
+        self.states: list[np.ndarray] = []
 
     def reset(self) -> None:
         self.inner.reset()
 
-    def predict(self, obs, instructions):
-        for text, state in zip(instructions, obs["state"]):
-            self.records.append((text, np.array(state)))
-        return self.inner.predict(obs, instructions)
+    def observe(self) -> dict[str, np.ndarray]:
+        obs = self.inner.observe()
+        self.states.append(np.array(obs["state"]))
+        return obs
+
+    def step(self, action: np.ndarray) -> bool:
+        return self.inner.step(action)
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 def dagger_indices(round_: int, episodes: int) -> range:
@@ -43,30 +52,29 @@ def dagger_indices(round_: int, episodes: int) -> range:
 
 
 def relabel_round(backend: MetaWorldBackend, suite: str, skills: Sequence[str], policy: Policy, round_: int,
-                  episodes: int) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, float]]:
-    """Roll `policy` out on `episodes` states per skill; returns per skill (states, expert labels), success rate."""
+                  episodes: int, relabel: Relabel = "all") -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, float]]:
+    """Roll `policy` out on `episodes` states per skill; returns per skill (states, expert labels) of the episodes
+    chosen by `relabel` ("all", or only the "failed" ones), and the success rate of all of them."""
     s = backend.suite(suite)
-    envs, prompts, owner = [], [], {}
-    for skill in skills:
-        text = s.skill(skill).instruction
-        owner[text] = skill
-        for k in dagger_indices(round_, episodes):
-            envs.append(backend.make_env(suite, skill, k))
-            prompts.append(text)
-    rec = RecordingPolicy(policy)
+    envs = [RecordingEnv(backend.make_env(suite, skill, k)) for skill in skills for k in dagger_indices(round_, episodes)]
     try:
-        outcomes = run_lockstep(envs, rec, prompts, s.max_steps)
+        outcomes = run_lockstep(envs, policy, [s.skill(env.skill).instruction for env in envs], s.max_steps)
     finally:
         for env in envs:
             env.close()
     experts = {skill: scripted_expert(skill) for skill in skills}
-    per_skill: dict[str, tuple[list, list]] = {skill: ([], []) for skill in skills}
+    kept = [env for env, outcome in zip(envs, outcomes) if relabel == "all" or not outcome.success]
+    per_skill: dict[str, list[np.ndarray]] = {skill: [] for skill in skills}
+    for t in range(max((len(env.states) for env in kept), default=0)):  # in the order lockstep queried them
+        for env in kept:
+            if t < len(env.states):
+                per_skill[env.skill].append(env.states[t])
+    data = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for text, state in rec.records:
-            skill = owner[text]
-            per_skill[skill][0].append(state)
-            per_skill[skill][1].append(np.clip(experts[skill].get_action(state.astype(np.float64)), -1.0, 1.0))
-    rates = {skill: float(np.mean([o.success for o, p in zip(outcomes, prompts) if owner[p] == skill])) for skill in skills}
-    data = {k: (np.asarray(v[0], np.float32).reshape(-1, 39), np.asarray(v[1], np.float32).reshape(-1, 4)) for k, v in per_skill.items()}
+        for skill, states in per_skill.items():
+            states = np.asarray(states, np.float32).reshape(-1, 39)
+            labels = [np.clip(experts[skill].get_action(x.astype(np.float64)), -1.0, 1.0) for x in states]
+            data[skill] = (states, np.asarray(labels, np.float32).reshape(-1, 4))
+    rates = {skill: float(np.mean([o.success for env, o in zip(envs, outcomes) if env.skill == skill])) for skill in skills}
     return data, rates
