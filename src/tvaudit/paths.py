@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 from tvaudit.errors import TvauditError
@@ -15,9 +16,8 @@ def cache_dir() -> Path:
     root = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "tvaudit").expanduser()
     try:
         root.mkdir(parents=True, exist_ok=True)
-        probe = root / ".write-test"
-        probe.write_text("")
-        probe.unlink()
+        with tempfile.NamedTemporaryFile(dir=root, prefix=".write-test-"):  # a unique name: processes check at once
+            pass
     except OSError as e:
         raise TvauditError(f"cache dir {root} is not writable ({e}); set {CACHE_ENV} to a writable directory") from e
     return root
