@@ -1,7 +1,8 @@
 """Meta-World step speed: the backend's simulators vs stock Meta-World envs, same actions.
 
-The backend binds an array version of `touching_object` to its own sims (tvaudit.envs.metaworld);
-Meta-World's loops over contact structs. For every mt10 skill both step the same recorded
+The backend binds an array version of `touching_object` (Meta-World's loops over contact structs) and a
+float version of the object quaternion (Meta-World's calls scipy's Rotation) to its own sims
+(tvaudit.envs.metaworld). For every mt10 skill both step the same recorded
 scripted-expert action sequence (noise sigma 0.3, no reset on success) from the same init state, in
 alternating repeats; the trajectories are checked equal, and the best repeat is reported.
 

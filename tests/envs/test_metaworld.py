@@ -181,3 +181,20 @@ def test_reach_experts_aim_the_tcp(backend, suite, skill):
             final[name] = float(np.linalg.norm(sim.tcp_center - sim._target_pos))
             env.close()
         assert 0.04 < final["stock"] < 0.05 and final["aimed"] < 0.02, final
+
+
+def test_quat_from_xmat_is_scipys_bitwise():
+    # random rotations hit all four branches; the simulated matrices are covered by the bitwise trajectory tests
+    from scipy.spatial.transform import Rotation
+
+    from tvaudit.envs.metaworld import quat_from_xmat
+
+    mats = Rotation.random(4000, random_state=0).as_matrix()
+    mats = np.concatenate([mats, np.eye(3)[None], np.diag([1.0, -1, -1])[None], np.diag([-1.0, 1, -1])[None],
+                           np.diag([-1.0, -1, 1])[None]])
+    branches = set()
+    for m in mats:
+        want = Rotation.from_matrix(m).as_quat()
+        np.testing.assert_array_equal(quat_from_xmat(m.reshape(-1)), want)
+        branches.add(int(np.argmax([m[0, 0], m[1, 1], m[2, 2], np.trace(m)])))
+    assert branches == {0, 1, 2, 3}

@@ -23,6 +23,7 @@ every mt10 and button skill).
 from __future__ import annotations
 
 import copy
+import math
 import threading
 import types
 import warnings
@@ -170,17 +171,51 @@ def _env_classes():
 def build_sim(skill: str, init_index: int):
     """A Meta-World env of `skill` frozen at the initial state of init index `init_index`.
 
-    Two methods are bound to the instance before its constructor runs (no Meta-World class is
+    Methods are bound to the instance before its constructor runs (no Meta-World class is
     changed): `_initialize_simulation`, so the constructor copies the skill's compiled MuJoCo model
-    instead of compiling the XML again (0.13 s -> 0.02 s), and `touching_object` (below). Tests check
-    that such sims step bitwise like stock Meta-World envs.
+    instead of compiling the XML again (0.13 s -> 0.02 s), `touching_object` and, for the skills in
+    QUAT_FRAMES, `_get_quat_objects` (below). Tests check that such sims step bitwise like stock
+    Meta-World envs.
     """
     cls = _env_classes()[f"{skill}-v3-goal-observable"]
     sim = cls.__new__(cls)
     sim._initialize_simulation = types.MethodType(_initialize_from_compiled, sim)
     sim.touching_object = types.MethodType(touching_object, sim)
+    if skill in QUAT_FRAMES:
+        kind, name = QUAT_FRAMES[skill]
+        sim._get_quat_objects = lambda: quat_from_xmat(getattr(sim.data, kind)(name).xmat)
     cls.__init__(sim, seed=init_index)
     return sim
+
+
+# The frame whose orientation each skill's `_get_quat_objects` reports, as
+# Rotation.from_matrix(data.<kind>(name).xmat).as_quat(); the other evaluated skills read an xquat or zeros.
+QUAT_FRAMES = {"reach": ("geom", "objGeom"), "push": ("geom", "objGeom"), "pick-place": ("geom", "objGeom"),
+               "door-open": ("geom", "handle"), "peg-insert-side": ("site", "pegGrasp")}
+
+
+def quat_from_xmat(xmat: np.ndarray) -> np.ndarray:
+    """scipy's Rotation.from_matrix(m).as_quat() (x, y, z, w) for a rotation matrix, on Python floats.
+
+    Meta-World calls scipy every step for the object's quaternion, about 40 us of wrapper and
+    validation around a few flops, a tenth of an audit's step time; this is the same branch
+    (Shepperd's method: the largest of the diagonal and the trace) and the same operations in the
+    same order, so the quaternion is bitwise scipy's (tested on random and simulated matrices).
+    """
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = xmat.ravel().tolist()
+    trace = m00 + m11 + m22
+    decision = (m00, m11, m22, trace)
+    choice = decision.index(max(decision))  # the first maximum, as numpy's argmax
+    if choice == 0:
+        q = (1 - trace + 2 * m00, m10 + m01, m20 + m02, m21 - m12)
+    elif choice == 1:
+        q = (m01 + m10, 1 - trace + 2 * m11, m21 + m12, m02 - m20)
+    elif choice == 2:
+        q = (m02 + m20, m12 + m21, 1 - trace + 2 * m22, m10 - m01)
+    else:
+        q = (m21 - m12, m02 - m20, m10 - m01, 1 + trace)
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array([x / norm for x in q])
 
 
 _COMPILED: dict[tuple, object] = {}  # (XML path, offscreen size) -> a compiled model no sim ever touches
