@@ -259,9 +259,9 @@ class _Builder:
     def _with_dagger(self, name: str, model: torch.nn.Module, data: TrainSet, skills: list[str], steps: int, lr: float,
                      seed: int) -> None:
         """DAgger rounds: roll out (a merged copy of) the current model, add the scripted expert's labels of the states
-        its rollouts visit (the failed ones, by default), train on. The rollouts (init indices disjoint from 0-39) double as validation: one more round only
-        measures, and the model keeps the weights of its best-measured round (worst skill, then mean), as DAgger
-        returns its best policy on validation; single training runs swing widely on peg-insert-side."""
+        its rollouts visit (only the failed ones, by default), train on. The rollouts (init indices disjoint from
+        0-39) double as validation: one more round only measures, and the model keeps the weights of its
+        best-measured round (worst skill, then mean), as DAgger returns its best policy on validation."""
         rates, best = [], None
         for r in range(self.cfg.dagger_rounds + 1):
             snapshot = copy.deepcopy(model)
