@@ -8,7 +8,6 @@ Init indices come from a range disjoint from the evaluation splits and the demon
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from typing import Literal
 
@@ -18,6 +17,7 @@ from tvaudit.envs.base import ClosedLoopEnv
 from tvaudit.envs.lockstep import run_lockstep
 from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
 from tvaudit.policies.base import Policy
+from tvaudit.training.demos import expert_action
 
 Relabel = Literal["all", "failed"]
 
@@ -70,11 +70,9 @@ def relabel_round(backend: MetaWorldBackend, suite: str, skills: Sequence[str], 
             if t < len(env.states):
                 per_skill[env.skill].append(env.states[t])
     data = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for skill, states in per_skill.items():
-            states = np.asarray(states, np.float32).reshape(-1, 39)
-            labels = [np.clip(experts[skill].get_action(x.astype(np.float64)), -1.0, 1.0) for x in states]
-            data[skill] = (states, np.asarray(labels, np.float32).reshape(-1, 4))
+    for skill, states in per_skill.items():
+        states = np.asarray(states, np.float32).reshape(-1, 39)
+        labels = [expert_action(experts[skill], x.astype(np.float64)) for x in states]
+        data[skill] = (states, np.asarray(labels, np.float32).reshape(-1, 4))
     rates = {skill: float(np.mean([o.success for env, o in zip(envs, outcomes) if env.skill == skill])) for skill in skills}
     return data, rates

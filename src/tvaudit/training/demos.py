@@ -42,7 +42,8 @@ class Demos:
     sha256: str  # of the cached file
 
 
-def _expert_action(expert, obs: np.ndarray) -> np.ndarray:
+def expert_action(expert, obs: np.ndarray) -> np.ndarray:
+    """The scripted expert's action at `obs` (float64), clipped to the action box."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "Constant(s) may be too high": the env clips, and so do we
         return np.clip(expert.get_action(obs), -1.0, 1.0)
@@ -60,7 +61,7 @@ def run_noisy_expert(backend: MetaWorldBackend, suite: str, skill: str, init_ind
         env.reset()
         for _ in range(max_steps):
             obs = env.observe()["state"]
-            a = _expert_action(expert, obs.astype(np.float64))
+            a = expert_action(expert, obs.astype(np.float64))
             states.append(obs)
             actions.append(a.astype(np.float32))
             if env.step(np.clip(a + sigma * rng.standard_normal(4), -1.0, 1.0)):
