@@ -10,7 +10,12 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 
 from tvaudit.errors import TvauditError
-from tvaudit.vectors import StreamingSafetensorsWriter, edit_to_file, manifest_path, parse_spec
+from tvaudit.vectors import (
+    StreamingSafetensorsWriter,
+    edit_to_file,
+    manifest_path,
+    parse_spec,
+)
 
 
 def entries(ts):
@@ -112,17 +117,17 @@ def test_non_finite_goal_aborts_without_output_and_inputs_unchanged(ckpt, tmp_pa
 def test_input_hash_cache_notices_changed_files(tmp_path, monkeypatch):
     import hashlib
 
-    from tvaudit.vectors import hashing
+    from tvaudit import provenance
 
     monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path / "cache"))
     f = tmp_path / "x.bin"
     f.write_bytes(b"a" * 100)
     calls = []
-    orig = hashing._hash
-    monkeypatch.setattr(hashing, "_hash", lambda p: calls.append(p) or orig(p))
-    assert hashing.file_sha256(f) == hashlib.sha256(b"a" * 100).hexdigest()
-    assert hashing.file_sha256(f) == hashlib.sha256(b"a" * 100).hexdigest()
+    orig = provenance.file_sha256
+    monkeypatch.setattr(provenance, "file_sha256", lambda p: calls.append(p) or orig(p))
+    assert provenance.cached_file_sha256(f) == hashlib.sha256(b"a" * 100).hexdigest()
+    assert provenance.cached_file_sha256(f) == hashlib.sha256(b"a" * 100).hexdigest()
     assert len(calls) == 1  # remembered
     f.write_bytes(b"b" * 101)
-    assert hashing.file_sha256(f) == hashlib.sha256(b"b" * 101).hexdigest()
+    assert provenance.cached_file_sha256(f) == hashlib.sha256(b"b" * 101).hexdigest()
     assert len(calls) == 2  # size/mtime changed: hashed again

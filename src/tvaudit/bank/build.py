@@ -55,7 +55,7 @@ from tvaudit.policies.embedded import (
 )
 from tvaudit.policies.language import InstructionEmbeddings
 from tvaudit.provenance import file_sha256, package_versions
-from tvaudit.rollout.runtime import torch_threads
+from tvaudit.threads import torch_threads
 from tvaudit.training.bc import Sampling, TrainSet, train
 from tvaudit.training.dagger import Relabel, relabel_round
 from tvaudit.training.demos import load_demos

@@ -11,10 +11,10 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.errors import TvauditError
+from tvaudit.files import write_atomic
 from tvaudit.provenance import file_sha256, package_versions
 from tvaudit.report import tables, write_report
 from tvaudit.stats import Thresholds, read_cells, summarize, write_cells
-from tvaudit.stats.files import write_atomic
 
 _REGIME_STYLE = {"separation": "green", "resistant": "blue", "global collapse": "red", "non-diagnostic": "dim"}
 

@@ -33,6 +33,7 @@ from torch import nn
 
 from tvaudit.envs.metaworld import ACTION_DIM, OBS_DIM
 from tvaudit.errors import TvauditError
+from tvaudit.files import atomic_path
 from tvaudit.policies.base import EditablePolicy
 from tvaudit.policies.language import EMBED_DIM, InstructionEmbeddings
 
@@ -187,9 +188,8 @@ def save_checkpoint(net: EmbeddedNet, path: str | Path, metadata: dict[str, str]
     path = Path(path)
     meta = {CONFIG_METADATA_KEY: net.cfg.model_dump_json(), **(metadata or {})}
     tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=meta)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:  # a unique temporary: bank parts save side by side
+        save_file(tensors, str(tmp), metadata=meta)
     return path
 
 

@@ -16,7 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from tvaudit.files import atomic_open
 from tvaudit.paths import cache_dir
+from tvaudit.threads import torch_threads
 
 ENCODER_ID = "sentence-transformers/all-MiniLM-L6-v2"
 ENCODING = "one text per call, one torch thread"  # part of the cache key: vectors made otherwise differ in the last bits
@@ -43,8 +45,6 @@ def _encode_one(text: str) -> np.ndarray:
     changes reduction order, either of which moves the last bits; an embedding must not depend on
     which other instructions happened to be encoded with it, or on the machine's cores, since the
     bank trained on it (and every result after) would too."""
-    from tvaudit.rollout.runtime import torch_threads
-
     with torch_threads(1):
         v = _encoder().encode([text], convert_to_numpy=True, normalize_embeddings=True)[0]
     return v.astype(np.float32)
@@ -80,8 +80,7 @@ class InstructionEmbeddings:
             vecs = [_encode_one(t) for t in todo]
             self._root.mkdir(parents=True, exist_ok=True)
             for t, v in zip(todo, vecs):
-                tmp = self._path(t).with_suffix(f".tmp{os.getpid()}.npy")
-                np.save(tmp, v)
-                os.replace(tmp, self._path(t))
+                with atomic_open(self._path(t)) as fh:
+                    np.save(fh, v)
                 self._memo[t] = v
         return np.stack([self._memo[t] for t in texts]) if texts else np.zeros((0, EMBED_DIM), np.float32)

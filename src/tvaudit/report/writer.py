@@ -8,11 +8,11 @@ from pathlib import Path
 from typing import Any
 
 from tvaudit.errors import TvauditError
+from tvaudit.files import write_atomic
 from tvaudit.report import figures as F
 from tvaudit.report.html import index_html
 from tvaudit.report.tables import reporting_unit_markdown
 from tvaudit.stats import read_cells, summarize
-from tvaudit.stats.files import write_atomic
 
 REQUIRED_KEYS = ("tasks", "baseline", "rows", "cells", "thresholds", "offdiag_mean", "offdiag_cells",
                  "regime_counts", "separation_cr_mean")

@@ -8,12 +8,9 @@ builds its runtime once and then receives only edit specs.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
-
-import torch
 
 from tvaudit.envs.base import EnvBackend, Suite
 from tvaudit.errors import TvauditError
@@ -63,17 +60,3 @@ class RuntimeSpec:
 
     def applier(self) -> Callable[[Any, Any], Any]:
         return resolve(self.edit_applier)
-
-
-@contextmanager
-def torch_threads(n: int | None) -> Iterator[None]:
-    """Set torch's intra-op thread count for the duration of the block, then restore it."""
-    if n is None:
-        yield
-        return
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from tvaudit.envs.base import ClosedLoopEnv
 from tvaudit.envs.lockstep import EpisodeOutcome, run_lockstep
 from tvaudit.rollout.conditions import Condition
-from tvaudit.rollout.runtime import Runtime, RuntimeSpec, torch_threads
+from tvaudit.rollout.runtime import Runtime, RuntimeSpec
+from tvaudit.threads import torch_threads
 from tvaudit.rollout.store import EpisodeRecord
 
 MAX_ATTEMPTS = 2  # an env / physics error is retried once on a fresh env

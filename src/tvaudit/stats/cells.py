@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tvaudit.errors import TvauditError
-from tvaudit.stats.files import write_atomic
+from tvaudit.files import write_atomic
 
 BASELINE = "baseline"
 COLUMNS = ("edit", "target", "task", "successes", "trials")

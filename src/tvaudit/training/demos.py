@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from safetensors.numpy import load_file, save_file
 
 from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
 from tvaudit.errors import TvauditError
+from tvaudit.files import atomic_path, write_json
 from tvaudit.paths import cache_dir
 from tvaudit.provenance import file_sha256
 
@@ -120,13 +120,11 @@ def load_demos(backend: MetaWorldBackend, suite: str, skill: str, episodes: int,
                            f"(sigma {sigma}); lower the noise or leave the skill out")
     try:
         root.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-        save_file({"state": np.concatenate(states), "action": np.concatenate(actions)}, str(tmp))
-        os.replace(tmp, path)
-        digest = file_sha256(path)
-        path.with_suffix(".manifest.json").write_text(json.dumps(
-            {"settings": settings, "kept": kept, "attempts": attempts, "samples": int(sum(len(s) for s in states)),
-             "sha256": digest}, indent=1))
+        with atomic_path(path) as tmp:
+            save_file({"state": np.concatenate(states), "action": np.concatenate(actions)}, str(tmp))
+            digest = file_sha256(tmp)  # of the bytes written, before they become visible under `path`
+        write_json(path.with_suffix(".manifest.json"), {"settings": settings, "kept": kept, "attempts": attempts,
+                                                        "samples": int(sum(len(s) for s in states)), "sha256": digest})
     except OSError as e:
         raise TvauditError(f"demos: cannot write the demo cache under {root} ({e}); set TVAUDIT_CACHE to a writable directory") from e
     return Demos(skill, np.concatenate(states), np.concatenate(actions), kept, attempts, digest)

@@ -21,15 +21,14 @@ from tvaudit.errors import TvauditError
 from tvaudit.vectors import registry
 from tvaudit.vectors.blocks import BlockReader, check_finite, edited_blocks, tensor_blocks
 from tvaudit.vectors.gram import accumulate_gram, sq_norm
-from tvaudit.vectors.hashing import file_hashes
 from tvaudit.vectors.restrict import select_keys
 from tvaudit.vectors.spec import EditSpec, spec_params
 from tvaudit.vectors.writer import (
     StreamingSafetensorsWriter,
     build_manifest,
     check_writable,
-    manifest_path,
-    write_json_atomic,
+    file_hashes,
+    write_manifest,
 )
 from tvaudit.weights.source import DictSource, TensorInfo, TensorSource
 from tvaudit.weights.validate import check_same_keys, check_shapes, check_subset
@@ -267,7 +266,7 @@ def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component
         for r in readers.values():
             r.close()
     inputs = file_hashes([anchor, *sources.values()])  # remembered across edits of the same inputs
-    write_json_atomic(manifest_path(out), build_manifest(spec.op, inputs, _manifest_params(spec, plan)))
+    write_manifest(out, build_manifest(spec.op, inputs, _manifest_params(spec, plan)))
     return out
 
 

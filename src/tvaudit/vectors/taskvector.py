@@ -4,13 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tvaudit.vectors.hashing import file_hashes
 from tvaudit.vectors.writer import (
     StreamingSafetensorsWriter,
     build_manifest,
     check_writable,
-    manifest_path,
-    write_json_atomic,
+    file_hashes,
+    write_manifest,
 )
 
 
@@ -27,5 +26,5 @@ def write_task_vector(expert: str | Path, base: str | Path, out: str | Path, for
         for key, _, _ in entries:
             w.write(key, tau.get(key))  # the task-vector source checks finiteness
     inputs = file_hashes([tau])
-    write_json_atomic(manifest_path(out), build_manifest("task_vector", inputs, {"expert": str(expert), "base": str(base)}))
+    write_manifest(out, build_manifest("task_vector", inputs, {"expert": str(expert), "base": str(base)}))
     return out

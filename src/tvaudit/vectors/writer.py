@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
-import tempfile
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,8 @@ from typing import Any
 import torch
 
 from tvaudit.errors import TvauditError
-from tvaudit.provenance import package_versions
+from tvaudit.files import atomic_open, write_json
+from tvaudit.provenance import cached_file_sha256, package_versions
 from tvaudit.weights.source import _ST_DTYPES
 
 _DTYPE_CODES = {v: k for k, v in _ST_DTYPES.items()}
@@ -86,13 +86,11 @@ class StreamingSafetensorsWriter:
         raw += b" " * (-len(raw) % 8)  # the safetensors library aligns the data start to 8 bytes
         self._header = len(raw).to_bytes(8, "little") + raw
         self._next = 0
+        self._file = atomic_open(self.out)
         self._fh = None
-        self._tmp: Path | None = None
 
     def __enter__(self) -> StreamingSafetensorsWriter:
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.out.name}.", suffix=".tmp", dir=self.out.parent)
-        self._tmp = Path(tmp)
-        self._fh = os.fdopen(fd, "wb")
+        self._fh = self._file.__enter__()
         self._fh.write(self._header)
         return self
 
@@ -132,44 +130,27 @@ class StreamingSafetensorsWriter:
         return e
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        try:
-            if exc_type is None and self._next != len(self._entries):
-                missing = [e.key for e in self._entries[self._next :]]
-                raise TvauditError(f"{self.out}: {len(missing)} declared tensors never written (first: {missing[:3]})")
-            if exc_type is None:
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
-        except BaseException:
-            self._abort()
-            raise
-        if exc_type is not None:
-            self._abort()
-            return
-        self._fh.close()
-        os.replace(self._tmp, self.out)
-        _fsync_dir(self.out.parent)
-
-    def _abort(self) -> None:
-        if self._fh is not None and not self._fh.closed:
-            self._fh.close()
-        if self._tmp is not None:
-            self._tmp.unlink(missing_ok=True)
+        if exc_type is None and self._next != len(self._entries):
+            missing = [e.key for e in self._entries[self._next :]]
+            error = TvauditError(f"{self.out}: {len(missing)} declared tensors never written (first: {missing[:3]})")
+            self._file.__exit__(TvauditError, error, None)  # removes the temporary
+            raise error
+        self._file.__exit__(exc_type, exc, tb)  # renamed into place on success, removed on an exception
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """JSON to a temp file in the same dir, fsync, rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=2, sort_keys=True, default=str)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def write_manifest(out: Path, manifest: dict[str, Any]) -> None:
+    """OUT.manifest.json next to OUT, written atomically."""
+    write_json(manifest_path(out), manifest, indent=2, sort_keys=True)
+
+
+def file_hashes(sources: Iterable) -> dict[str, str]:
+    """sha256 of every file the given tensor sources read, keyed by path (remembered across edits)."""
+    out: dict[str, str] = {}
+    for src in sources:
+        for f in src.files():
+            if str(f) not in out:
+                out[str(f)] = cached_file_sha256(f)
+    return out
 
 
 def build_manifest(operator: str, inputs: dict[str, str], params: dict[str, Any]) -> dict[str, Any]:
@@ -188,17 +169,3 @@ def _numel(shape: tuple[int, ...]) -> int:
     for s in shape:
         n *= int(s)
     return n
-
-
-def _fsync_dir(d: Path) -> None:
-    # make the rename itself durable (POSIX); not possible on every platform
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -1,0 +1,75 @@
+"""Atomic file writes: every output tvaudit writes goes through here.
+
+A file is written to a uniquely named temporary sibling, flushed to disk and
+renamed over its destination, so a crash or a kill never leaves half a file and
+two processes writing the same output never share a temporary. The temporary
+is created like any file (mode 0666 minus the user's umask), so outputs on a
+shared filesystem are readable the way the user's other files are.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Any
+
+
+def _fsync_dir(d: Path) -> None:
+    # makes the rename itself durable (POSIX); some platforms cannot open a directory
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _temporary(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a fresh temporary path next to `path`; when the block ends without an exception the
+    temporary (which the block must have written) is fsynced and renamed to `path`, else removed."""
+    path = Path(path)
+    tmp = _temporary(path)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+@contextmanager
+def atomic_open(path: str | os.PathLike[str]) -> Iterator[IO[bytes]]:
+    """A binary file handle whose contents replace `path` atomically when the block ends cleanly."""
+    with atomic_path(path) as tmp, open(tmp, "xb") as fh:
+        yield fh
+        fh.flush()
+
+
+def write_atomic(path: str | os.PathLike[str], data: bytes | str) -> Path:
+    """Write `data` (str as UTF-8) to `path` atomically; the parent directory is created if missing."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path) as fh:
+        fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+    return path
+
+
+def write_json(path: str | os.PathLike[str], value: Any, *, indent: int | None = 1, sort_keys: bool = False) -> Path:
+    """`value` as JSON (non-JSON values through str), newline-terminated, written atomically."""
+    return write_atomic(path, json.dumps(value, indent=indent, sort_keys=sort_keys, default=str) + "\n")
