@@ -124,8 +124,9 @@ def test_flow_integration_by_hand():
     c = torch.tensor([0.1, -0.2, 0.3, 0.05])
     head.velocity = lambda feat, x, t: c - 0.5 * x  # known field, so Euler has a closed form
     feat = torch.zeros(2, 24)
-    out = head.act(feat, torch.Generator().manual_seed(9))
-    x = torch.randn((2, 4), generator=torch.Generator().manual_seed(9))
+    x0 = torch.randn((2, 4), generator=torch.Generator().manual_seed(9))
+    out = head.act(feat, x0)
+    x = x0.clone()
     for _ in range(4):
         x = x + 0.25 * (c - 0.5 * x)
     torch.testing.assert_close(out, x.clamp(-1, 1))
@@ -146,7 +147,7 @@ def test_each_head_learns_a_mapping(head):
     assert curve[-1] < curve[0]
     with torch.no_grad():
         feat = net.features(torch.from_numpy(prompts[:, 0]), torch.zeros(2, 39))
-        pred = net.action_head.act(feat, torch.Generator().manual_seed(0))
+        pred = net.action_head.act(feat, torch.randn((2, 4), generator=torch.Generator().manual_seed(0)))
     assert (pred - torch.from_numpy(targets)).abs().max() < 0.15
 
 
@@ -173,3 +174,34 @@ def test_embedding_does_not_depend_on_its_batch_or_threads(tmp_path):
     finally:
         torch.set_num_threads(1)
     np.testing.assert_array_equal(together[0], alone[0])
+
+
+def test_flow_rows_depend_only_on_their_slot_seed_not_their_batch(embeddings):
+    """A stochastic head's row is bitwise the same whichever rows share its call and in whatever order."""
+    policy = EmbeddedPolicy(init_net(PolicyConfig(head="flow"), seed=0), seed=3, embeddings=embeddings)
+    assert policy.stochastic
+    obs = _obs(100, seed=1)
+    words = [f"task {i % 3}" for i in range(100)]
+    seeds = list(range(1000, 1100))
+    policy.reset(seeds)
+    full = policy.predict(obs, words)
+    for order in (list(range(7)), [99, 3, 50], list(range(64, 100))):
+        policy.reset(seeds)  # every slot's stream starts over
+        part = policy.predict({"state": obs["state"][order]}, [words[i] for i in order], slots=order)
+        np.testing.assert_array_equal(part, full[order])
+    policy.reset([s + 1 for s in seeds])  # other episode seeds: other noise, other actions
+    assert not np.array_equal(policy.predict(obs, words), full)
+    policy.reset(seeds)  # the stream advances within an episode: the second query draws new noise
+    first = policy.predict(obs, words)
+    assert not np.array_equal(policy.predict(obs, words), first)
+
+
+@pytest.mark.parametrize("head", ["l1", "discrete"])
+def test_deterministic_heads_ignore_seeds(head, embeddings):
+    policy = EmbeddedPolicy(init_net(PolicyConfig(head=head, **TINY), seed=0), embeddings=embeddings)
+    assert not policy.stochastic
+    obs = _obs(5)
+    policy.reset([1, 2, 3, 4, 5])
+    a = policy.predict(obs, ["x"] * 5)
+    policy.reset([9, 9, 9, 9, 9])
+    np.testing.assert_array_equal(policy.predict(obs, ["x"] * 5, slots=[0, 1, 2, 3, 4]), a)

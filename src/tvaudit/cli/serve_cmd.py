@@ -17,10 +17,9 @@ def _load(policy: str, checkpoint: Path, device: Optional[str], image_size: int,
           center_crop: bool, action_head_class: Optional[str], proprio_projector_class: Optional[str]):
     """(policy, obs_spec override or None) for one family."""
     if policy == "embedded":
-        from tvaudit.envs.metaworld import OBS_DIM
         from tvaudit.policies.embedded import EmbeddedPolicy
 
-        return EmbeddedPolicy.from_checkpoint(checkpoint), {"state": ((OBS_DIM,), "float32")}
+        return EmbeddedPolicy.from_checkpoint(checkpoint), None  # it declares its obs_spec
     if policy in ("mergevla", "openvla-oft"):
         import torch
 

@@ -18,6 +18,7 @@ The instruction encoder is frozen and outside the checkpoint (policies/language.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import MutableMapping, Sequence
@@ -31,13 +32,16 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import nn
 
-from tvaudit.envs.metaworld import ACTION_DIM, OBS_DIM
 from tvaudit.errors import TvauditError
 from tvaudit.files import atomic_path
 from tvaudit.policies.base import EditablePolicy
 from tvaudit.policies.language import EMBED_DIM, InstructionEmbeddings
 
 HEADS = ("l1", "discrete", "flow")
+# What the policy reads and writes (declared here, matched against the env backend at run time):
+# Meta-World's 39-d state observation and 4-d action.
+OBS_DIM = 39
+ACTION_DIM = 4
 PROPRIO_INDEX = (0, 1, 2, 3, 18, 19, 20, 21)  # hand xyz + gripper, current and previous frame
 CONFIG_METADATA_KEY = "tvaudit.policy_config"
 
@@ -146,13 +150,14 @@ class ActionHead(nn.Module):
         xt = (1 - t) * x0 + t * target
         return ((self.velocity(feat, xt, t) - (target - x0)) ** 2).mean()
 
-    def act(self, feat: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    def act(self, feat: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Actions for the fused features; the flow head integrates from `noise` ([B, ACTION_DIM], x at t=0)."""
         if self.kind == "l1":
             return self.net(feat).clamp(-1.0, 1.0)
         if self.kind == "discrete":
             logits = self.net(feat).view(-1, ACTION_DIM, self.bins)
             return bins_to_actions(logits.argmax(-1), self.bins)
-        x = torch.randn((feat.shape[0], ACTION_DIM), generator=generator)
+        x = noise
         dt = 1.0 / self.flow_steps
         for k in range(self.flow_steps):
             t = torch.full((feat.shape[0], 1), k * dt)
@@ -250,10 +255,29 @@ def load_net(path: str | Path) -> EmbeddedNet:
     return net
 
 
+# Rows per forward pass of a stochastic head. MKL picks its GEMM kernel by the number of rows, and
+# kernels differ in the last bits, so a row's actions would depend on how many envs shared its call;
+# blocks of a fixed size (the last one zero-padded) make each row's numbers independent of its batch.
+STOCHASTIC_BLOCK = 64
+
+
+def stream_seed(policy_seed: int, seed: int) -> int:
+    """The noise stream of one episode slot: its episode seed mixed with the policy's own seed."""
+    return int.from_bytes(hashlib.sha256(f"{policy_seed}:{seed}".encode()).digest()[:8], "little") >> 1
+
+
 class EmbeddedPolicy(EditablePolicy):
-    """Batched inference of an EmbeddedNet: predict(obs, instructions) -> [B, 1, 4]."""
+    """Batched inference of an EmbeddedNet: predict(obs, instructions, slots) -> [B, 1, 4].
+
+    The flow head is stochastic: the initial noise of each row comes from its slot's generator
+    (seeded by reset(seeds)), and its rows are evaluated in blocks of STOCHASTIC_BLOCK, so an
+    episode's actions are bitwise the same whatever other episodes share its lockstep batch.
+    The l1 and discrete heads are deterministic and run the plain batched forward pass.
+    """
 
     chunk_size = 1
+    obs_spec = {"state": ((OBS_DIM,), "float32")}
+    action_dim = ACTION_DIM
 
     def __init__(self, net: EmbeddedNet, seed: int = 0, embeddings: InstructionEmbeddings | None = None):
         self.net = net.eval()
@@ -261,7 +285,8 @@ class EmbeddedPolicy(EditablePolicy):
             p.requires_grad_(False)
         self.seed = seed
         self._embeddings = embeddings or InstructionEmbeddings()
-        self._generator = torch.Generator().manual_seed(seed)
+        self._streams: list[torch.Generator] = []
+        self._seeds: Sequence[int] | None = None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, seed: int = 0, embeddings: InstructionEmbeddings | None = None) -> EmbeddedPolicy:
@@ -271,9 +296,23 @@ class EmbeddedPolicy(EditablePolicy):
     def config(self) -> PolicyConfig:
         return self.net.cfg
 
-    def reset(self) -> None:
-        # flow-head noise restarts from the seed, so a batch of episodes replays exactly
-        self._generator = torch.Generator().manual_seed(self.seed)
+    @property
+    def stochastic(self) -> bool:  # type: ignore[override]
+        return self.net.cfg.head == "flow"
+
+    def reset(self, seeds: Sequence[int] | None = None) -> None:
+        # slot s draws its noise from seeds[s] (None: slot s from seed s), restarting every batch
+        self._seeds = None if seeds is None else [int(x) for x in seeds]
+        self._streams = []
+
+    def _stream(self, slot: int) -> torch.Generator:
+        while len(self._streams) <= slot:
+            k = len(self._streams)
+            if self._seeds is not None and k >= len(self._seeds):
+                raise TvauditError(f"embedded policy: slot {slot} was not started by reset() ({len(self._seeds)} seeds)")
+            seed = k if self._seeds is None else self._seeds[k]
+            self._streams.append(torch.Generator().manual_seed(stream_seed(self.seed, seed)))
+        return self._streams[slot]
 
     def weights(self) -> MutableMapping[str, torch.Tensor]:
         return dict(self.net.state_dict(keep_vars=False))
@@ -285,10 +324,23 @@ class EmbeddedPolicy(EditablePolicy):
         return torch.from_numpy(self._embeddings.get(list(instructions))), torch.from_numpy(state)
 
     @torch.no_grad()
-    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> np.ndarray:
+    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str],
+                slots: Sequence[int] | None = None) -> np.ndarray:
         lang, state = self._inputs(obs, instructions)
-        actions = self.net.action_head.act(self.net.features(lang, state), self._generator)
-        return actions.numpy()[:, None, :]
+        if not self.stochastic:
+            return self.net.action_head.act(self.net.features(lang, state)).numpy()[:, None, :]
+        rows = range(len(instructions)) if slots is None else slots
+        if len(rows) != len(instructions):
+            raise TvauditError(f"embedded policy: {len(rows)} slots for {len(instructions)} rows")
+        noise = torch.stack([torch.randn(ACTION_DIM, generator=self._stream(int(r))) for r in rows])
+        out = []
+        for start in range(0, len(rows), STOCHASTIC_BLOCK):
+            block = slice(start, start + STOCHASTIC_BLOCK)
+            n = len(noise[block])
+            pad = STOCHASTIC_BLOCK - n
+            args = [torch.nn.functional.pad(t[block], (0, 0, 0, pad)) for t in (lang, state, noise)]
+            out.append(self.net.action_head.act(self.net.features(args[0], args[1]), args[2])[:n])
+        return torch.cat(out).numpy()[:, None, :]
 
     @torch.no_grad()
     def hidden_states(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> list[torch.Tensor]:
