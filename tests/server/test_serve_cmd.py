@@ -60,15 +60,15 @@ def test_embedded_family_is_served_with_its_state_input(tmp_path):
     from tvaudit.cli.serve_cmd import _load
     from tvaudit.envs.metaworld import OBS_DIM
     from tvaudit.policies.embedded import EmbeddedPolicy, PolicyConfig, init_net, save_checkpoint
-    from tvaudit.policies.protocol import ArraySpec
-    from tvaudit.policies.server import PolicyServer
+    from tvaudit.policies.server import PolicyServer, declared_obs_spec
 
     path = save_checkpoint(init_net(PolicyConfig(width=16, depth=1, proprio_width=8, head_width=16), seed=0),
                            tmp_path / "goal.safetensors")
-    policy, spec = _load("embedded", path, None, 224, None, True, None, None)
-    assert spec == {"state": ((OBS_DIM,), "float32")}
+    policy, override = _load("embedded", path, None, 224, None, True, None, None)
+    assert override is None  # the policy declares what it reads; it matches the Meta-World backend's state
+    assert {k: (v.shape, v.dtype) for k, v in declared_obs_spec(policy).items()} == {"state": ((OBS_DIM,), "float32")}
     obs = {"state": np.random.default_rng(0).standard_normal((2, OBS_DIM)).astype(np.float32)}
-    with PolicyServer(policy, obs_spec={k: ArraySpec(*v) for k, v in spec.items()}) as server:
+    with PolicyServer(policy) as server:
         remote = RemotePolicy(server.url, timeout=30)
         local = EmbeddedPolicy.from_checkpoint(path)
         got = remote.predict(obs, ["push the puck", "open the door"])
