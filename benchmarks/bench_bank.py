@@ -18,9 +18,9 @@ import time
 import torch
 
 from tvaudit.bank import load_bank
-from tvaudit.envs.lockstep import run_lockstep
+from tvaudit.rollout.lockstep import run_lockstep
 from tvaudit.envs.metaworld import MetaWorldBackend
-from tvaudit.policies.scripted import ScriptedExpertPolicy
+from tvaudit.training.demos import ScriptedExpertPolicy
 
 
 def throughput(backend, suite, policy, pairs) -> tuple[float, int, float, float]:

@@ -24,7 +24,7 @@ import torch
 
 from tvaudit.audit.runtimes import checkpoint_runtime
 from tvaudit.audit.sources import open_bank
-from tvaudit.envs.lockstep import run_lockstep
+from tvaudit.rollout.lockstep import run_lockstep
 from tvaudit.rollout.conditions import FileHasher, make_condition
 from tvaudit.rollout.engine import Engine, Request
 from tvaudit.rollout.executors import LocalExecutor

@@ -37,7 +37,7 @@ def test_non_diagnostic_target_gets_no_alpha_star(tmp_path):
     goal = write_goal(tmp_path / "goal_weak.safetensors", [1.0, 0.3, 1.0, 1.0])  # s1's baseline fails
     d["runtime"]["kwargs"]["goal"] = str(goal)
     d["checkpoints"]["goal"] = str(goal)
-    summary = Audit(parse_plan(d), tmp_path / "run", report=False).run()
+    summary = Audit(parse_plan(d), tmp_path / "run", report=False).run().to_json()
     assert summary["baseline"]["s1"]["sr"] == 0.0
     assert all(p["target_sr"] == 0.0 for p in summary["sweep"]["s1"])
     assert "s1" not in summary["alpha_star"] and "s0" in summary["alpha_star"]

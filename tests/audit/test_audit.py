@@ -82,7 +82,7 @@ def read_cells(path):
 def test_full_audit_matches_independent_closed_loop(tmp_path):
     plan = parse_plan(plan_dict(tmp_path))
     run = tmp_path / "run"
-    summary = Audit(plan, run, report=False).run()
+    summary = Audit(plan, run, report=False).run().to_json()
     sel, held = range(10), range(20, 26)
 
     cells = read_cells(run / "cells.csv")
@@ -137,7 +137,7 @@ def test_full_audit_matches_independent_closed_loop(tmp_path):
 
     # resume: nothing to do, identical outputs, no new episodes
     before = (run / "summary.json").read_text()
-    again = Audit(parse_plan(plan_dict(tmp_path)), run, report=False).run()
+    again = Audit(parse_plan(plan_dict(tmp_path)), run, report=False).run().to_json()
     with ResultsStore(run / "store.sqlite") as store:
         assert store.count() == n_stored
     assert json.dumps(again["rows"]) == json.dumps(json.loads(before)["rows"])
@@ -147,7 +147,7 @@ def test_full_audit_matches_independent_closed_loop(tmp_path):
 def test_default_rule_smallest_alpha_reads_controls_there_only(tmp_path):
     alphas = [0.5, 0.8, 1.0, 1.2]
     plan = parse_plan(plan_dict(tmp_path, entries=[{"kind": "matrix"}, {"kind": "sweep", "alphas": alphas}]))
-    summary = Audit(plan, tmp_path / "run", report=False).run()
+    summary = Audit(plan, tmp_path / "run", report=False).run().to_json()
     sel = range(10)
     # by hand from the closed-form success model: the smallest alpha whose target count is 0
     zero = {t: [a for a in alphas if expected_count({t: a}, t, sel) == 0] for t in SKILLS}
@@ -238,11 +238,13 @@ def test_plan_yaml_relative_paths(tmp_path):
 
 @pytest.mark.slow
 def test_driver_releases_its_policy_when_workers_hold_their_own(tmp_path):
+    from rollout.pointmass import GainPolicy
+
     plan = parse_plan(plan_dict(tmp_path, entries=[{"kind": "matrix"}]))
-    local = Audit(plan, tmp_path / "local", report=False)
-    local.run()
-    assert not local.runtime.policy.closed  # the local executor rolls out on the driver's policy
-    pooled = Audit(plan, tmp_path / "process", executor="process", workers=2, report=False)
-    pooled.run()
-    assert pooled.runtime.policy.closed  # e.g. a served policy's claim, free for a worker
+    GainPolicy.instances.clear()
+    Audit(plan, tmp_path / "local", report=False).run()
+    assert [p.closed for p in GainPolicy.instances] == [False]  # the local executor rolls out on the driver's policy
+    GainPolicy.instances.clear()
+    Audit(plan, tmp_path / "process", executor="process", workers=2, report=False).run()
+    assert [p.closed for p in GainPolicy.instances] == [True]  # e.g. a served policy's claim, free for a worker
     assert read_cells(tmp_path / "process" / "cells.csv") == read_cells(tmp_path / "local" / "cells.csv")

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
-from tvaudit.envs.lockstep import run_lockstep
+from tvaudit.rollout.lockstep import run_lockstep
 from tvaudit.envs.metaworld import MT10, PRETRAIN, BUTTON, MetaWorldBackend, build_sim
 from tvaudit.errors import TvauditError
-from tvaudit.policies.scripted import ScriptedExpertPolicy
+from tvaudit.training.demos import ScriptedExpertPolicy
 
 
 @pytest.fixture(scope="module")
@@ -91,8 +91,8 @@ def test_stop_on_first_success_and_step_limit(backend):
     # a policy that never moves stops at the step limit without success
     class Still:
         chunk_size = 1
-        def reset(self): pass
-        def predict(self, obs, instructions):
+        def reset(self, seeds=None): pass
+        def predict(self, obs, instructions, slots=None):
             return np.zeros((len(instructions), 1, 4), np.float32)
     envs = [backend.make_env("mt10", "drawer-open", 0)]
     out = run_lockstep(envs, Still(), ["x"], 12)

@@ -38,7 +38,7 @@ def test_served_libero_matrix_runs_end_to_end(tmp_path):
             "checkpoints": {"goal": "goal.safetensors", "vectors": {s: f"tau{i}.safetensors" for i, s in enumerate(SKILLS)}},
             "entries": [{"kind": "matrix", "alpha": 1.0}],
         }, root=tmp_path)
-        summary = run_audit(plan, tmp_path / "run")
+        summary = run_audit(plan, tmp_path / "run").to_json()
         assert RemotePolicy(server.url).health()["edit"] is None  # every edit was reverted on the server
     with open(tmp_path / "run" / "cells.csv") as f:
         rows = list(csv.DictReader(f))

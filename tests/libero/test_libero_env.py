@@ -8,7 +8,7 @@ from libero_tiny import IMAGE, RENDER, TinyLiberoPolicy
 from test_readme_plan import GOAL_SKILLS
 
 from tvaudit.envs.libero import AGENTVIEW, MAX_STEPS, NOOP, PROPRIO, WAIT_STEPS, WRIST, LiberoBackend
-from tvaudit.envs.lockstep import run_lockstep
+from tvaudit.rollout.lockstep import run_lockstep
 from tvaudit.errors import TvauditError
 from tvaudit.policies.client import RemotePolicy
 from tvaudit.policies.server import PolicyServer
@@ -182,11 +182,11 @@ def test_a_served_policy_drives_libero_and_edits_revert_exactly(backend):
             self.policy, self.calls = policy, []
             self.chunk_size = policy.chunk_size
 
-        def reset(self):
-            self.policy.reset()
+        def reset(self, seeds=None):
+            self.policy.reset(seeds)
 
-        def predict(self, obs, instructions):
-            actions = self.policy.predict(obs, instructions)
+        def predict(self, obs, instructions, slots=None):
+            actions = self.policy.predict(obs, instructions, slots)
             self.calls.append((obs, list(instructions), actions))
             return actions
 

@@ -12,6 +12,7 @@ from tvaudit.report import write_report
 from tvaudit.report import figures as F
 from tvaudit.report.writer import FIGURES
 from tvaudit.stats import read_cells, summarize, wilson_interval, write_cells
+from tvaudit.stats.schema import SweepPointSummary
 
 DATA = Path(__file__).parents[1] / "stats" / "data"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -36,11 +37,12 @@ def make_run(tmp_path, *, extras=True):
     run = tmp_path / "run"
     cells = read_cells(DATA / "phase1_cells.csv")
     write_cells(cells, run / "cells.csv")
-    summary = summarize(cells, seed=0, n_bootstrap=500)
+    summary = summarize(cells, seed=0, n_bootstrap=500).to_json()
     if extras:
         summary["alpha_star"] = {"t0": 0.7, "t3": 1.0}
         summary["sweep"] = {t: sweep_points(p) for t, p in SWEEP.items()}
-        summary["heldout"] = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0, n_bootstrap=500)
+        summary["heldout"] = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0,
+                                       n_bootstrap=500).to_json()["rows"]
         summary["run"] = {"config": "phase1.yaml", "seeds": [0], "versions": {"tvaudit": "0.1.0"}}
     (run / "summary.json").write_text(json.dumps(summary))
     return run, summary
@@ -121,8 +123,12 @@ def test_figures_skipped_without_their_data(tmp_path):
         assert what in page
 
 
+def _sweep(points):
+    return {t: [SweepPointSummary(**p) for p in pts] for t, pts in points.items()}
+
+
 def test_frontier_marks_alpha_star():
-    fig = F.alpha_frontier({t: sweep_points(p) for t, p in SWEEP.items()}, {"t0": 0.7})
+    fig = F.alpha_frontier(_sweep({t: sweep_points(p) for t, p in SWEEP.items()}), {"t0": 0.7})
     ax = fig.axes[0]
     diamonds = [line for line in ax.lines if line.get_marker() == "D" and len(line.get_xdata())]
     assert [(float(d.get_xdata()[0]), float(d.get_ydata()[0])) for d in diamonds] == [(0.0, 75.0)]
@@ -130,12 +136,12 @@ def test_frontier_marks_alpha_star():
     t0 = next(line for line in ax.lines if line.get_label() == "t0")
     assert list(t0.get_xdata()) == [60, 10, 0, 0, 0, 0]
     assert F.alpha_frontier(None, None) is None
-    assert F.alpha_frontier({"t0": [{"alpha": 1.0, "target_sr": 0.0, "mean_control_sr": None}]}, None) is None
+    assert F.alpha_frontier(_sweep({"t0": [{"alpha": 1.0, "target_sr": 0.0, "mean_control_sr": None}]}), None) is None
 
 
 def test_heldout_bars_data(tmp_path):
     held = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0, n_bootstrap=100)
-    fig = F.heldout_bars({"heldout": held, "alpha_star": {"t0": 0.75}})
+    fig = F.heldout_bars(held.model_copy(update={"heldout": held.rows, "alpha_star": {"t0": 0.75}}))
     ax = fig.axes[0]
     assert [round(b.get_height()) for b in ax.patches] == [78, 65, 48, 65, 4]
     worst = next(line for line in ax.lines if line.get_marker() == "D")
@@ -152,15 +158,15 @@ def test_bad_run_dirs_leave_nothing(tmp_path):
     with pytest.raises(TvauditError, match="stale"):
         write_report(run)
     (run / "summary.json").write_text("{not json")
-    with pytest.raises(TvauditError, match="cannot read .*summary.json"):
+    with pytest.raises(TvauditError, match="summary.json is not a tvaudit summary"):
         write_report(run)
     (run / "summary.json").write_text(json.dumps({"rows": []}))
-    with pytest.raises(TvauditError, match="lacks key"):
+    with pytest.raises(TvauditError, match="is not a tvaudit summary .*`thresholds`: Field required"):
         write_report(run)
     summary["cells"][0]["successes"] = 20
     summary["sweep"] = {"t0": [{"target_sr": 0}]}
     (run / "summary.json").write_text(json.dumps(summary))
-    with pytest.raises(TvauditError, match=r"sweep\['t0'\]\[0\] needs"):
+    with pytest.raises(TvauditError, match=r"`sweep.t0.0.alpha`: Field required"):
         write_report(run)
     assert sorted(p.name for p in run.iterdir()) == ["cells.csv", "summary.json"]
 
@@ -175,12 +181,16 @@ def test_summary_computed_when_absent(tmp_path):
 
 def test_optional_sections(tmp_path):
     run, summary = make_run(tmp_path, extras=False)
-    summary["collapse_k"] = [{"k": 2, "set": ["t0", "t2"], "alpha": 0.7071, "target_sr": 0.0, "control_sr": 10.0}]
-    summary["probes"] = [{"label": "sign_plus_t0", "target": "t0",
-                          "cells": {"t0": {"successes": 10, "trials": 20, "sr": 50.0},
-                                    "t1": {"successes": 18, "trials": 20, "sr": 90.0}}}]
-    summary["errors"] = [{"label": "neg_t0", "skill": "t1", "init_index": 3, "error": "MuJoCo instability"}]
-    summary["heldout"] = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0, n_bootstrap=50)["rows"]
+    summary["collapse_k"] = [{"k": 2, "set": ["t0", "t2"], "alpha": 0.7071, "label": "collapse_k2_t0+t2",
+                              "target_sr": 0.0, "control_sr": 10.0}]
+    summary["probes"] = [{"entry": "sign_probe", "label": "sign_plus_t0", "target": "t0", "paraphrase": None,
+                          "condition_id": "0123456789abcdef", "spec": None,
+                          "cells": {"t0": {"successes": 10, "trials": 20, "sr": 50.0, "ci": [29.9, 70.1]},
+                                    "t1": {"successes": 18, "trials": 20, "sr": 90.0, "ci": [69.9, 97.2]}}}]
+    summary["errors"] = [{"label": "neg_t0", "condition_id": "0123456789abcdef", "skill": "t1", "init_index": 3,
+                          "seed": 0, "error": "MuJoCo instability"}]
+    summary["heldout"] = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0,
+                                   n_bootstrap=50).to_json()["rows"]
     (run / "summary.json").write_text(json.dumps(summary))
     page = write_report(run).read_text()
     md = (run / "report.md").read_text()
@@ -188,5 +198,5 @@ def test_optional_sections(tmp_path):
         assert "t0, t2" in text and "0.71" in text
         assert "t0 10/20 (50%), t1 18/20 (90%)" in text
         assert "1 episode" in text or "error (excluded from trials): 1" in text
-    # held-out rows given as a plain list are drawn too
+    assert "MuJoCo instability" in page and "MuJoCo instability" in md  # each errored episode's message is shown
     assert (run / "figures" / "heldout_bars.png").exists()

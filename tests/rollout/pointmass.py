@@ -79,7 +79,7 @@ class PointMassBackend(EnvBackend):
     def suites(self) -> list[str]:
         return ["line"]
 
-    def make_env(self, suite: str, skill: str, init_index: int) -> ClosedLoopEnv:
+    def make_env(self, suite: str, skill: str, init_index: int, seed: int = 0) -> ClosedLoopEnv:
         k = self.suite(suite).names.index(skill)
         key = f"{skill}/{init_index}"
         marker = self.marker_dir / key.replace("/", "_") if self.marker_dir else None
@@ -90,11 +90,13 @@ class GainPolicy(EditablePolicy):
     """action = gain[k] * tanh(4 (g - x)); k is read from the instruction's last word."""
 
     chunk_size = 1
+    instances: list[GainPolicy] = []  # every policy built in this process, for tests of who closes what
 
     def __init__(self, gains: Sequence[float]):
         self.gain = torch.nn.Parameter(torch.tensor(list(gains), dtype=torch.float32), requires_grad=False)
         self.calls = 0  # batched policy calls, for the lockstep test
         self.closed = False
+        GainPolicy.instances.append(self)
 
     def close(self) -> None:
         self.closed = True
@@ -102,7 +104,7 @@ class GainPolicy(EditablePolicy):
     def weights(self):
         return {"head.gain": self.gain.data}
 
-    def predict(self, obs, instructions):
+    def predict(self, obs, instructions, slots=None):
         self.calls += 1
         state = torch.from_numpy(obs["state"])
         k = torch.tensor([int(s.split()[-1]) for s in instructions])

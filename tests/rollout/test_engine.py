@@ -38,7 +38,7 @@ def expected(cond, skill, init, n_skills=4, max_steps=40):
 def test_engine_matches_an_independent_closed_loop(tmp_path):
     skills = ("s0", "s1", "s2", "s3")
     with ResultsStore(tmp_path / "store.sqlite") as store:
-        conds = conditions(tmp_path, FileHasher(store))
+        conds = conditions(tmp_path, FileHasher())
         reqs = [Request(c, skills, tuple(range(10))) for c in conds]
         progress = Engine(store, LocalExecutor(spec(), store.path), batch_episodes=16).run(reqs)
         assert progress.total == progress.done == len(conds) * 40
@@ -59,7 +59,7 @@ def test_engine_matches_an_independent_closed_loop(tmp_path):
 
 def test_rerun_skips_done_episodes_and_never_duplicates(tmp_path):
     with ResultsStore(tmp_path / "store.sqlite") as store:
-        conds = conditions(tmp_path, FileHasher(store), alphas=(1.0,))
+        conds = conditions(tmp_path, FileHasher(), alphas=(1.0,))
         reqs = [Request(c, ("s0", "s1"), tuple(range(6)), seeds=(0, 1)) for c in conds]
         first = Engine(store, LocalExecutor(spec(), store.path)).run(reqs[:2])
         assert first.done == 2 * 2 * 6 * 2
@@ -74,17 +74,20 @@ def test_make_batches_cuts_per_condition(tmp_path):
     reqs = [Request(c, ("s0", "s1", "s2"), tuple(range(5))) for c in conds]
     done = {(conds[0].condition_id, "s0", 0, 0)}
     batches = make_batches(reqs, done, batch_episodes=6)
-    assert all(len({u.condition.condition_id for u in b}) == 1 for b in batches)
-    assert [sum(len(u.episodes) for u in b) for b in batches] == [6, 6, 2, 6, 6, 3]
-    flat = [(u.condition.condition_id, u.skill, i) for b in batches for u in b for i, _ in u.episodes]
+    assert [b.condition.condition_id for b in batches] == [conds[0].condition_id] * 3 + [conds[1].condition_id] * 3
+    assert [len(b.episodes) for b in batches] == [6, 6, 2, 6, 6, 3]
+    flat = [(b.condition.condition_id, e.skill, e.init_index) for b in batches for e in b.episodes]
     assert len(flat) == len(set(flat)) == 29
+    # skills in request order, init indices in order within a skill: (s0, 1..4), (s1, 0..4), (s2, 0..4)
+    assert [(e.skill, e.init_index) for b in batches[:3] for e in b.episodes] == \
+        [("s0", i) for i in range(1, 5)] + [(s, i) for s in ("s1", "s2") for i in range(5)]
 
 
 def test_errors_are_retried_once_and_recorded(tmp_path):
     faults = {"s1/2": "flaky", "s2/3": "broken"}
     rs = spec(faults=faults, marker_dir=str(tmp_path))
     with ResultsStore(tmp_path / "store.sqlite") as store:
-        base = make_condition("baseline", None, build_runtime().identity, FileHasher(store))
+        base = make_condition("baseline", None, build_runtime().identity, FileHasher())
         progress = Engine(store, LocalExecutor(rs, store.path)).run([Request(base, ("s1", "s2"), tuple(range(5)))])
         eps = {(e.skill, e.init_index): e for e in store.episodes()}
     assert progress.errors == 1
@@ -102,9 +105,10 @@ def test_edit_is_reverted_exactly(tmp_path):
     before = worker.runtime.policy.gain.detach().clone()
     hasher = FileHasher()
     cond = make_condition("neg", DeltaSpec(vector=tau, alpha=0.3), worker.runtime.identity, hasher, target="s1")
-    from tvaudit.rollout.worker import WorkUnit
+    from tvaudit.rollout.episodes import Episode
+    from tvaudit.rollout.worker import Batch
 
-    worker.run((WorkUnit(cond, "s1", ((0, 0),)),))
+    worker.run(Batch(cond, (Episode("s1", 0, 0),)))
     assert not torch.equal(worker.runtime.policy.gain, before)
     worker.close()
     assert torch.equal(worker.runtime.policy.gain, before)
@@ -132,13 +136,14 @@ def test_paraphrased_instructions_reach_the_policy(tmp_path):
     seen = []
     original = worker.runtime.policy.predict
 
-    def spy(obs, instructions):
+    def spy(obs, instructions, slots=None):
         seen.extend(instructions)
-        return original(obs, instructions)
+        return original(obs, instructions, slots)
 
     worker.runtime.policy.predict = spy
-    from tvaudit.rollout.worker import WorkUnit
+    from tvaudit.rollout.episodes import Episode
+    from tvaudit.rollout.worker import Batch
 
     cond = make_condition("para", None, worker.runtime.identity, FileHasher(), paraphrase=1)
-    worker.run((WorkUnit(cond, "s2", ((0, 0),)),))
+    worker.run(Batch(cond, (Episode("s2", 0, 0),)))
     assert set(seen) == {"move to spot 2"}

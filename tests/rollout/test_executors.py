@@ -38,7 +38,7 @@ def run_with(kind, tmp_path, **kw):
                      "rollout.pointmass:apply_delta")
     path = tmp_path / kind / "store.sqlite"
     with ResultsStore(path) as store:
-        reqs = requests(tmp_path, FileHasher(store))
+        reqs = requests(tmp_path, FileHasher())
         with make_executor(kind, rs, path, **kw) as ex:
             progress = Engine(store, ex, batch_episodes=10).run(reqs)
         assert progress.done == progress.total == 7 * 24
@@ -74,7 +74,7 @@ def run_audit(tmp: str, store_path: str, step_sleep: float = 0.0) -> None:
     rs = RuntimeSpec("rollout.pointmass:build_runtime", {"n_skills": 3, "step_sleep": step_sleep},
                      "rollout.pointmass:apply_delta")
     with ResultsStore(store_path) as store:
-        reqs = requests(Path(tmp), FileHasher(store))
+        reqs = requests(Path(tmp), FileHasher())
         with make_executor("local", rs, Path(store_path)) as ex:
             Engine(store, ex, batch_episodes=6).run(reqs)
 

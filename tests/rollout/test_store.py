@@ -89,24 +89,29 @@ def test_two_processes_write_one_store(tmp_path):
     assert sorted(keys) == sorted(list(range(n // 2)) + [1000 * (p + 1) + i for p in range(2) for i in range(n // 2, n)])
 
 
-def test_file_hasher_caches_by_size_and_mtime(tmp_path):
+def test_file_hasher_caches_by_size_and_mtime(tmp_path, monkeypatch):
     import hashlib
     import os
 
+    from tvaudit import provenance
+
+    monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path / "cache"))
+    reads = []
+    original = provenance.file_sha256
+    monkeypatch.setattr(provenance, "file_sha256", lambda p: reads.append(p) or original(p))
     f = tmp_path / "tau.safetensors"
     f.write_bytes(b"abc")
-    with ResultsStore(tmp_path / "s.sqlite") as store:
-        h = FileHasher(store)
-        assert h(f) == hashlib.sha256(b"abc").hexdigest()
-        st = f.stat()
-        assert store.cached_hash(str(f.resolve()), st.st_size, st.st_mtime_ns) == hashlib.sha256(b"abc").hexdigest()
-        f.write_bytes(b"abcd")
-        os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
-        assert FileHasher(store)(f) == hashlib.sha256(b"abcd").hexdigest()
-        d = tmp_path / "dir"
-        d.mkdir()
-        (d / "x").write_bytes(b"1")
-        expect = hashlib.sha256(b"x" + hashlib.sha256(b"1").hexdigest().encode()).hexdigest()
-        assert h(d) == expect
-        with pytest.raises(TvauditError, match="does not exist"):
-            h(tmp_path / "missing.safetensors")
+    h = FileHasher()
+    assert h(f) == hashlib.sha256(b"abc").hexdigest()
+    assert FileHasher()(f) == hashlib.sha256(b"abc").hexdigest() and len(reads) == 1  # remembered in the cache dir
+    st = f.stat()
+    f.write_bytes(b"abcd")
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert FileHasher()(f) == hashlib.sha256(b"abcd").hexdigest() and len(reads) == 2  # changed: hashed again
+    d = tmp_path / "dir"
+    d.mkdir()
+    (d / "x").write_bytes(b"1")
+    expect = hashlib.sha256(b"x" + hashlib.sha256(b"1").hexdigest().encode()).hexdigest()
+    assert h(d) == expect
+    with pytest.raises(TvauditError, match="does not exist"):
+        h(tmp_path / "missing.safetensors")

@@ -1,6 +1,7 @@
 """Rows the paper's tables do not exercise: boundaries, zero baselines, missing controls."""
 
 import pytest
+from pydantic import ValidationError
 
 from tvaudit.errors import TvauditError
 from tvaudit.stats import Cell, Thresholds, summarize
@@ -33,7 +34,7 @@ def test_zero_baseline_control_left_out_and_listed():
     s = summarize(table(
         {"a": (20, 20), "b": (0, 20), "c": (10, 20)},
         [("neg_a", "a", {"a": (0, 20), "b": (2, 20), "c": (5, 20)})],
-    ), seed=0, n_bootstrap=100)
+    ), seed=0, n_bootstrap=100).to_json()
     r = rows_of(s)["neg_a"]
     assert r["excluded_controls"] == ["b"]
     assert r["raw_mean_control"] == pytest.approx((10 + 25) / 2)  # raw mean keeps b
@@ -49,7 +50,7 @@ def test_trials_differ_by_cell_and_cr_is_uncapped():
     s = summarize(table(
         {"a": (9, 10), "b": (10, 20)},
         [("neg_a", "a", {"a": (1, 20), "b": (8, 10)})],
-    ), seed=0, n_bootstrap=100)
+    ), seed=0, n_bootstrap=100).to_json()
     r = rows_of(s)["neg_a"]
     assert r["target_sr"] == 5.0 and r["target_baseline_sr"] == 90.0
     assert r["normalized_retention"] == pytest.approx(160.0)  # 80 / 50, not capped at 100
@@ -60,7 +61,7 @@ def test_non_diagnostic_rows_are_shown_but_not_classified_or_tested():
     s = summarize(table(
         {"a": (8, 20), "b": (20, 20)},
         [("neg_a", "a", {"a": (0, 20), "b": (20, 20)}), ("neg_b", "b", {"a": (8, 20), "b": (0, 20)})],
-    ), seed=0, n_bootstrap=100)
+    ), seed=0, n_bootstrap=100).to_json()
     rows = rows_of(s)
     assert rows["neg_a"]["regime"] == "non_diagnostic"
     assert rows["neg_a"]["te"] == pytest.approx(40.0)  # metrics still reported
@@ -73,12 +74,14 @@ def test_non_diagnostic_rows_are_shown_but_not_classified_or_tested():
 def test_edit_with_only_its_target_cell():
     # an alpha-sweep point where the controls were not rolled out
     s = summarize(table({"a": (20, 20), "b": (20, 20)}, [("neg_a@0.5", "a", {"a": (0, 20)})]), seed=0,
-                  n_bootstrap=100)
+                  n_bootstrap=100).to_json()
     r = rows_of(s)["neg_a@0.5"]
     assert r["controls"] == [] and r["raw_mean_control"] is None and r["sel"] is None
     assert r["regime"] is None and r["te"] == 100.0
 
 
 def test_bad_thresholds():
-    with pytest.raises(TvauditError, match="threshold `separation` must be a percent"):
+    with pytest.raises(ValidationError, match="threshold `separation` must be a percent"):
         Thresholds(separation=140)
+    with pytest.raises(ValidationError, match="threshold `floor` must be a percent"):
+        Thresholds(floor=float("nan"))

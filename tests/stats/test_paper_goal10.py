@@ -31,7 +31,7 @@ CROSSWALK_CR = {"t0": 43.9, "t2": 64.3, "t3": 51.5, "t5": 65.4, "t6": 63.9}
 @pytest.fixture(scope="module")
 def summary():
     # the paper's seed and resample count (recompute_ninecontrol_stats.py)
-    return summarize(read_cells(DATA), seed=20260725, n_bootstrap=100_000)
+    return summarize(read_cells(DATA), seed=20260725, n_bootstrap=100_000).to_json()
 
 
 def test_selectivity_table(summary):
@@ -102,7 +102,7 @@ def test_classified_rows_tests(summary):
 def test_heldout_table():
     """Supp. tab:heldout: each separation row at its alpha* on held-out states 20-39
     (data/heldout_goal10_cells.csv reconstructed to match the printed per-row values)."""
-    s = summarize(read_cells(DATA.with_name("heldout_goal10_cells.csv")), seed=0, n_bootstrap=1000)
+    s = summarize(read_cells(DATA.with_name("heldout_goal10_cells.csv")), seed=0, n_bootstrap=1000).to_json()
     # target -> (raw mean control, normalized retention, worst control), percent
     expect = {"t0": (74, 78, 35), "t2": (62, 65, 0), "t3": (47, 48, 0), "t5": (62, 65, 0), "t6": (4, 4, 0)}
     rows = {r["target"]: r for r in s["rows"]}

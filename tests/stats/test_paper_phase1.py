@@ -29,7 +29,7 @@ HAND = {
 
 @pytest.fixture(scope="module")
 def summary():
-    return summarize(read_cells(DATA), seed=1, n_bootstrap=2000)
+    return summarize(read_cells(DATA), seed=1, n_bootstrap=2000).to_json()
 
 
 def test_effect_table_reproduced(summary):
@@ -89,10 +89,10 @@ def test_aggregates(summary):
 
 
 def test_thresholds_change_the_taxonomy():
-    s = summarize(read_cells(DATA), thresholds=Thresholds(separation=35.0), seed=1, n_bootstrap=100)
+    s = summarize(read_cells(DATA), thresholds=Thresholds(separation=35.0), seed=1, n_bootstrap=100).to_json()
     # t0's 38.3% raw mean control now clears the bar
     assert s["regime_counts"]["separation"] == 3
-    s = summarize(read_cells(DATA), thresholds=Thresholds(floor=96.0), seed=1, n_bootstrap=100)
+    s = summarize(read_cells(DATA), thresholds=Thresholds(floor=96.0), seed=1, n_bootstrap=100).to_json()
     assert next(r for r in s["rows"] if r["edit"] == "neg_t3")["regime"] == "non_diagnostic"
     assert s["regime_counts"]["non_diagnostic"] == 1
 

@@ -30,7 +30,7 @@ def test_summarize_writes_json_and_markdown(app, tmp_path):
     assert res.exit_code == 0, res.output
     assert "Minimum reporting unit" in res.output and "global collapse" in res.output
     data = json.loads(out.read_text())
-    expect = summarize(read_cells(PHASE1), seed=5, n_bootstrap=500)
+    expect = summarize(read_cells(PHASE1), seed=5, n_bootstrap=500).to_json()
     assert data["rows"] == json.loads(json.dumps(expect["rows"]))
     assert data["paired_tests"] == json.loads(json.dumps(expect["paired_tests"]))
     import hashlib

@@ -89,8 +89,8 @@ def test_dagger_relabels_visited_states_with_the_expert(backend):
 
     class Still:
         chunk_size = 1
-        def reset(self): pass
-        def predict(self, obs, instructions):
+        def reset(self, seeds=None): pass
+        def predict(self, obs, instructions, slots=None):
             return np.zeros((len(instructions), 1, 4), np.float32)
 
     data, rates = relabel_round(backend, "button", ["button-press"], Still(), 0, episodes=2)
@@ -110,7 +110,7 @@ def test_dagger_relabels_visited_states_with_the_expert(backend):
 
 def test_dagger_relabel_failed_keeps_only_failed_episodes(backend):
     # the scripted expert drives button-press (succeeds), nothing drives button-press-wall (fails)
-    from tvaudit.policies.scripted import ScriptedExpertPolicy
+    from tvaudit.training.demos import ScriptedExpertPolicy
 
     suite = backend.suite("button")
     expert = ScriptedExpertPolicy(suite)
@@ -118,8 +118,8 @@ def test_dagger_relabel_failed_keeps_only_failed_episodes(backend):
 
     class HalfExpert:
         chunk_size = 1
-        def reset(self): pass
-        def predict(self, obs, instructions):
+        def reset(self, seeds=None): pass
+        def predict(self, obs, instructions, slots=None):
             out = expert.predict(obs, instructions)
             out[[text == wall for text in instructions]] = 0.0
             return out

@@ -1,161 +1,34 @@
 """Audit plans: what to roll out, as YAML (validated with pydantic) or as Python objects.
 
-A plan names the env backend and suite, where theta_goal / theta_base / tau_i
-come from (an embedded bank, explicit checkpoints, or a custom runtime factory)
-and a list of entries, each one experiment of the paper:
+A plan names the env backend and suite, where theta_goal / theta_base / tau_i come from (an
+embedded bank, explicit checkpoints, or a custom runtime factory), the trials, seeds and
+thresholds, and a list of entries, each one experiment of the paper. Every entry kind is one
+module of `tvaudit.audit.kinds` (its model, the skills it references and edits, the conditions it
+plans and its summary section); `tvaudit.audit.kinds.KINDS` lists them.
 
-    matrix      every skill's -alpha tau_i on its target and all controls (+ the baseline row)
-    sweep       alpha sweep per target; alpha* by the constrained operating-point rule
-    heldout     each alpha* re-evaluated on init indices 20-39 with the full control panel
-    collapse_k  cumulative multi-skill negation at alpha = alpha_single / sqrt(k)
-    sequential  negate one vector after another
-    sign_probe  -tau vs +tau at matched norm
-    random      a norm-matched random direction
-    compose     goal- or base-anchored mean / sum / TIES / DARE composition
-    project     retain-orthogonal / mutually orthogonal multi-negation
-    restrict    component-only and depth-band negations
-    paraphrase  the target's paraphrased instructions, with and without the edit
-    edit        any edit spec of tvaudit.vectors (vectors named `tau:<skill>`, `base`)
-
-Validation happens before any rollout and names the plan file, the entry and the field.
+Validation happens before any rollout and names the plan file, the line and the field, for the
+errors pydantic finds and for the ones found later against the suite and the sources.
 """
 
 from __future__ import annotations
 
-import math
+import difflib
+from functools import cache
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, create_model, field_validator
 
-from tvaudit.audit.alpha_star import AlphaRule
+from tvaudit.audit.kinds import KINDS, registry_version
+from tvaudit.audit.kinds.base import Entry, Seed, Trials
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
 from tvaudit.errors import TvauditError
-
-DEFAULT_ALPHAS = (0.5, 0.75, 1.0, 1.25, 1.5)
+from tvaudit.stats.taxonomy import Thresholds
 
 
 class _Model(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-PositiveAlpha = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-Trials = Annotated[int, Field(gt=0)]
-
-
-class MatrixEntry(_Model):
-    kind: Literal["matrix"] = "matrix"
-    alpha: PositiveAlpha = 1.0
-    targets: list[str] | None = None  # default: every plan skill
-
-
-class SweepEntry(_Model):
-    kind: Literal["sweep"] = "sweep"
-    alphas: list[PositiveAlpha] = Field(default_factory=lambda: list(DEFAULT_ALPHAS), min_length=1)
-    targets: list[str] | None = None
-    rule: AlphaRule = AlphaRule()
-
-
-class HeldoutEntry(_Model):
-    kind: Literal["heldout"] = "heldout"
-    targets: list[str] | None = None  # default: every target the sweep gave an alpha*
-    alphas: dict[str, PositiveAlpha] | None = None  # explicit alpha* per target (no sweep needed)
-    trials: Trials | None = None  # default: the plan's trials
-
-
-class CollapseKEntry(_Model):
-    kind: Literal["collapse_k"] = "collapse_k"
-    skills: list[str] | None = None  # default: the matrix's separation rows, in suite order
-    alpha_single: PositiveAlpha = 1.0
-    max_k: Trials | None = None
-
-
-class SequentialStep(_Model):
-    skill: str
-    alpha: PositiveAlpha = 1.0
-
-
-class SequentialEntry(_Model):
-    kind: Literal["sequential"] = "sequential"
-    steps: list[SequentialStep] = Field(min_length=2)
-    evaluate: list[str] | None = None
-
-
-class SignProbeEntry(_Model):
-    kind: Literal["sign_probe"] = "sign_probe"
-    target: str
-    alpha: PositiveAlpha = 1.0
-    evaluate: list[str] | None = None
-
-
-class RandomEntry(_Model):
-    kind: Literal["random"] = "random"
-    target: str
-    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
-    alpha: PositiveAlpha = 1.0
-    match: Literal["global", "per_tensor"] = "global"
-    evaluate: list[str] | None = None
-
-
-class ComposeEntry(_Model):
-    kind: Literal["compose"] = "compose"
-    skills: list[str] = Field(min_length=1)
-    anchor: Literal["goal", "base"] = "goal"
-    method: Literal["mean", "sum", "ties", "dare"] = "mean"
-    alpha: PositiveAlpha = 1.0
-    density: float = Field(0.3, gt=0, le=1)  # TIES
-    drop: float = Field(0.9, ge=0, lt=1)  # DARE
-    seed: int = 0  # DARE masks
-    evaluate: list[str] | None = None
-
-
-class ProjectEntry(_Model):
-    kind: Literal["project"] = "project"
-    targets: list[str] = Field(min_length=1)
-    mode: Literal["retain_orthogonal", "mutual_orthogonal"]
-    retain: list[str] | None = None  # retain_orthogonal: default every other plan skill
-    alphas: list[PositiveAlpha] = Field(default_factory=lambda: [0.5, 1.0], min_length=1)
-    evaluate: list[str] | None = None
-
-
-class RestrictVariant(_Model):
-    components: list[str] | None = None
-    layers: str | None = None
-    rel_norm: PositiveAlpha | None = None  # ||delta|| = rel_norm * ||tau_i||: norm-matched ablations
-
-
-class RestrictEntry(_Model):
-    kind: Literal["restrict"] = "restrict"
-    target: str
-    alpha: PositiveAlpha = 1.0
-    variants: list[RestrictVariant] = Field(min_length=1)
-    evaluate: list[str] | None = None
-
-
-class ParaphraseEntry(_Model):
-    kind: Literal["paraphrase"] = "paraphrase"
-    target: str
-    alpha: PositiveAlpha = 1.0
-    paraphrases: list[Annotated[int, Field(ge=0)]] | None = None  # default: all of the skill's
-
-
-class EditEntry(_Model):
-    kind: Literal["edit"] = "edit"
-    label: str = Field(min_length=1)
-    target: str | None = None
-    spec: dict[str, Any]
-    evaluate: list[str] | None = None
-
-
-_KINDS = ("matrix", "sweep", "heldout", "collapse_k", "sequential", "sign_probe", "random", "compose", "project",
-          "restrict", "paraphrase", "edit")
-
-Entry = Annotated[
-    Union[MatrixEntry, SweepEntry, HeldoutEntry, CollapseKEntry, SequentialEntry, SignProbeEntry, RandomEntry,
-          ComposeEntry, ProjectEntry, RestrictEntry, ParaphraseEntry, EditEntry],
-    Field(discriminator="kind"),
-]
 
 
 class BankSource(_Model):
@@ -181,10 +54,13 @@ class RuntimeSource(_Model):
     edit_applier: str = "tvaudit.vectors:apply_inplace"
 
 
-class ThresholdConfig(_Model):
-    suppressed: float = Field(20.0, ge=0, le=100)
-    separation: float = Field(40.0, ge=0, le=100)
-    floor: float = Field(50.0, ge=0, le=100)
+class _Source(BaseModel):
+    """Where a plan came from: the file and its composed YAML tree (for line numbers)."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+
+    where: str
+    node: Any = None
 
 
 class AuditPlan(_Model):
@@ -197,10 +73,11 @@ class AuditPlan(_Model):
     skills: list[str] | None = None  # default: the whole suite, in suite order
     trials: Trials = 20  # per cell, on init indices 0..trials-1 (the selection split)
     heldout_trials: Trials = 20  # on init indices 20..
-    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
-    thresholds: ThresholdConfig = ThresholdConfig()
+    seeds: list[Seed] = Field(default_factory=lambda: [0], min_length=1)
+    thresholds: Thresholds = Thresholds()
     batch_episodes: Trials = 100  # envs per lockstep call; smaller batches leave less idle tail per worker
     entries: list[Entry] = Field(min_length=1)
+    _source: _Source = PrivateAttr(default_factory=lambda: _Source(where="<plan>"))
 
     @field_validator("trials")
     @classmethod
@@ -218,31 +95,59 @@ class AuditPlan(_Model):
                              f"{HELDOUT_SPLIT.start}-{HELDOUT_SPLIT.stop - 1}")
         return v
 
+    @field_validator("seeds")
+    @classmethod
+    def _distinct(cls, v: list[int]) -> list[int]:
+        repeated = sorted({s for s in v if v.count(s) > 1})
+        if repeated:
+            raise ValueError(f"seed {repeated[0]} is listed twice; a repeated seed would count the same episodes "
+                             "twice as trials")
+        return v
+
     def model_post_init(self, _context: Any) -> None:
         sources = [s for s in (self.bank, self.checkpoints, self.runtime) if s is not None]
         if self.runtime is None and len(sources) != 1:
             raise ValueError("give exactly one of `bank:` or `checkpoints:` (or a custom `runtime:`)")
         if len(sources) > 2 or (self.runtime is not None and self.bank is not None):
             raise ValueError("a custom `runtime:` takes its task vectors from `checkpoints:`, not from `bank:`")
-        kinds = [e.kind for e in self.entries]
-        if "heldout" in kinds:
-            h = next(e for e in self.entries if e.kind == "heldout")
-            if h.alphas is None and "sweep" not in kinds:
-                raise ValueError("a `heldout` entry needs a `sweep` entry (for alpha*) or explicit `alphas:`")
-        if "collapse_k" in kinds:
-            c = next(e for e in self.entries if e.kind == "collapse_k")
-            if c.skills is None and "matrix" not in kinds:
-                raise ValueError("a `collapse_k` entry without `skills:` needs a `matrix` entry (its separation rows)")
-        for kind in ("matrix", "sweep", "heldout", "collapse_k"):
-            if kinds.count(kind) > 1:
+        for kind in {e.kind for e in self.entries if e.unique}:
+            if sum(e.kind == kind for e in self.entries) > 1:
                 raise ValueError(f"at most one `{kind}` entry per plan")
+        for entry in self.entries:
+            entry.check_plan(self)
 
+    def __eq__(self, other: object) -> bool:  # the same plan wherever it was read from
+        return isinstance(other, AuditPlan) and self.model_dump() == other.model_dump()
+
+    __hash__ = None  # type: ignore[assignment]  # plans hold lists
+
+    # where things are ---------------------------------------------------------
     @property
     def selection_indices(self) -> tuple[int, ...]:
         return tuple(SELECTION_SPLIT[: self.trials])
 
     def heldout_indices(self, trials: int | None = None) -> tuple[int, ...]:
         return tuple(HELDOUT_SPLIT[: trials or self.heldout_trials])
+
+    def first(self, kind: str) -> Entry | None:
+        return next((e for e in self.entries if e.kind == kind), None)
+
+    def where(self, *loc: str | int) -> str:
+        """'plan.yaml:12: `entries.3.target`' for a field of this plan (the line where the YAML has it)."""
+        line = _yaml_line(self._source.node, loc) if self._source.node is not None else None
+        at = f"{self._source.where}:{line}" if line else self._source.where
+        return f"{at}: `{'.'.join(map(str, loc)) or '<plan>'}`"
+
+    def entry_where(self, entry: Entry, *loc: str | int) -> str:
+        index = next(i for i, e in enumerate(self.entries) if e is entry)
+        return self.where("entries", index, *loc)
+
+
+@cache
+def _plan_model(version: int) -> type[AuditPlan]:
+    """AuditPlan with its entries a discriminated union of every registered kind."""
+    union = Annotated[Union[tuple(KINDS.values())], Field(discriminator="kind")]  # noqa: UP007
+    return create_model("AuditPlan", __base__=AuditPlan, entries=(list[union], Field(min_length=1)))
 
 
 # loading ---------------------------------------------------------------------
@@ -265,16 +170,49 @@ def _yaml_line(node: yaml.Node | None, loc: tuple) -> int | None:
     return line
 
 
+def _fields_at(model: type[BaseModel] | None, loc: tuple) -> list[str]:
+    """The field names a model accepts at `loc` (for "did you mean")."""
+    for key in loc:
+        if model is None:
+            return []
+        if isinstance(key, int):
+            continue
+        if key in KINDS and model is AuditPlan:
+            model = KINDS[key]
+            continue
+        field = model.model_fields.get(str(key))
+        if field is None:
+            model = KINDS.get(str(key))
+            continue
+        ann = field.annotation
+        model = next((a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)),
+                     None)
+    return list(model.model_fields) if model is not None else []
+
+
 def _format_errors(e: ValidationError, where: str, root: yaml.Node | None) -> str:
     lines = []
     for err in e.errors():
         loc = tuple(err["loc"])
-        if len(loc) > 2 and loc[0] == "entries" and loc[2] in _KINDS:
+        if len(loc) > 2 and loc[0] == "entries" and loc[2] in KINDS:
+            kind = loc[2]
             loc = loc[:2] + loc[3:]  # drop pydantic's discriminator tag from the path
+        else:
+            kind = None
         field = ".".join(str(x) for x in loc) or "<plan>"
         line = _yaml_line(root, loc) if root is not None else None
         at = f"{where}:{line}" if line else where
         msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            known = _fields_at(KINDS[kind] if kind else AuditPlan, loc[2:-1] if kind else loc[:-1])
+            close = difflib.get_close_matches(str(loc[-1]), known, n=1)
+            msg = f"unknown field `{loc[-1]}`" + (f"; did you mean `{close[0]}`?" if close else
+                                                  f"; known: {', '.join(known)}" if known else "")
+        elif err["type"] == "union_tag_invalid":
+            tag = str(err.get("ctx", {}).get("tag", ""))
+            close = difflib.get_close_matches(tag, list(KINDS), n=1)
+            msg = f"unknown entry kind {tag!r}" + (f"; did you mean {close[0]!r}?" if close else "") + \
+                f" (known: {', '.join(KINDS)})"
         lines.append(f"{at}: `{field}`: {msg}")
     return "invalid audit plan:\n  " + "\n  ".join(lines)
 
@@ -306,27 +244,28 @@ def parse_plan(data: Any, where: str = "<plan>", root: Path | None = None, node:
     if root is not None:
         data = _resolve_paths(data, root)
     try:
-        return AuditPlan.model_validate(data)
+        plan = _plan_model(registry_version()).model_validate(data)
     except ValidationError as e:
         raise TvauditError(f"{where}: " + _format_errors(e, where, node)) from None
-    except TvauditError as e:
-        raise TvauditError(f"{where}: {e}") from None
+    plan._source = _Source(where=where, node=node)
+    return plan
 
 
 def load_plan(path: str | Path) -> AuditPlan:
     """Read and validate a plan file; relative checkpoint paths are taken relative to it."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as e:
-        raise TvauditError(f"{path}: cannot read the audit plan ({e})") from e
+        raise TvauditError(f"{path}: cannot read the audit plan ({e.strerror or e})") from e
+    except UnicodeDecodeError as e:
+        raise TvauditError(f"{path}: not a text file (byte {e.start} is not UTF-8); an audit plan is YAML") from None
     try:
         data = yaml.safe_load(text)
         node = yaml.compose(text)
     except yaml.YAMLError as e:
-        raise TvauditError(f"{path}: not valid YAML ({e})") from e
+        mark = getattr(e, "problem_mark", None)
+        at = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark is not None else str(path)
+        problem = getattr(e, "problem", None) or str(e)
+        raise TvauditError(f"{at}: not valid YAML ({problem})") from None
     return parse_plan(data, str(path), path.parent.resolve(), node)
-
-
-def alpha_label(alpha: float) -> str:
-    return f"{alpha:g}" if math.isfinite(alpha) else str(alpha)

@@ -32,27 +32,34 @@ class Sources:
         return [p for p in (self.goal, self.base, *self.vectors.values()) if p is not None]
 
 
-def open_bank(suite: str, config: str = "default", head: str | None = None, log=None):
-    """The embedded benchmark's bank for `suite`: built on first use (minutes), then read from the cache."""
-    from tvaudit.bank import BankConfig, build_bank
+def open_bank(suite: str, config: str = "default", head: str | None = None, log=None, build: bool = True):
+    """The embedded benchmark's bank for `suite`: built on first use (minutes), then read from the cache
+    (build False: only read; a missing bank is an error)."""
+    from tvaudit.bank import BankConfig, build_bank, load_bank
 
     cfg = BankConfig.tiny(suite=suite, head=head or "l1") if config == "tiny" else None
+    if not build:
+        return load_bank(suite=suite, head=head, config=cfg)
     return build_bank(suite=suite, head=head, config=cfg, log=log)
 
 
-def resolve_sources(plan: AuditPlan, log=None) -> Sources:
-    """Files of the plan's source; a bank is built here (in the driver), so workers only load theta_goal."""
+def resolve_sources(plan: AuditPlan, log=None, torch_threads: int | None = None, build: bool = True) -> Sources:
+    """Files of the plan's source; a bank is built here (in the driver), so workers only load theta_goal.
+    torch_threads: intra-op threads of every rollout worker while it runs episodes."""
     if plan.bank is not None:
-        bank = open_bank(plan.suite, plan.bank.config, plan.bank.head, log)
+        bank = open_bank(plan.suite, plan.bank.config, plan.bank.head, log, build)
         runtime = RuntimeSpec("tvaudit.audit.runtimes:checkpoint_runtime",
-                              {"backend": plan.backend, "suite": plan.suite, "goal": str(bank.goal)})
+                              {"backend": plan.backend, "suite": plan.suite, "goal": str(bank.goal)},
+                              torch_threads=torch_threads)
         return Sources(runtime, Path(bank.goal), Path(bank.base), {s: Path(p) for s, p in bank.vectors.items()},
                        list(bank.skills))
     ck = plan.checkpoints
     assert ck is not None  # the plan validator guarantees a source
     if plan.runtime is not None:
-        runtime = RuntimeSpec(plan.runtime.factory, dict(plan.runtime.kwargs), plan.runtime.edit_applier)
+        runtime = RuntimeSpec(plan.runtime.factory, dict(plan.runtime.kwargs), plan.runtime.edit_applier,
+                              torch_threads)
     else:
         runtime = RuntimeSpec("tvaudit.audit.runtimes:checkpoint_runtime",
-                              {"backend": plan.backend, "suite": plan.suite, "goal": str(ck.goal)})
+                              {"backend": plan.backend, "suite": plan.suite, "goal": str(ck.goal)},
+                              torch_threads=torch_threads)
     return Sources(runtime, ck.goal, ck.base, dict(ck.vectors))

@@ -60,8 +60,10 @@ from tvaudit.training.bc import Sampling, TrainSet, train
 from tvaudit.training.dagger import Relabel, relabel_round
 from tvaudit.training.demos import load_demos
 
-BANK_FORMAT = 4  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time;
-# 4: reach experts aim the TCP (envs.metaworld.TCP_AIMED), skill-balanced minibatches, DAgger relabels failed rollouts
+BANK_FORMAT = 5  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time;
+# 4: reach experts aim the TCP (envs.metaworld.TCP_AIMED), skill-balanced minibatches, DAgger relabels failed rollouts;
+# 5: DAgger rollouts through the audit's episode runner, so the flow head's noise is drawn per episode (the flow
+# banks change; the deterministic l1 and discrete banks are bitwise the same tensors as format 4's)
 LORA_TARGETS = r"vlm\.(lang_proj|state_proj|blocks\.\d+\.fc[12])"
 LORA_FULL_MODULES = ["action_head", "proprio_projector"]  # fully trained in every expert (modules_to_save)
 

@@ -1,8 +1,9 @@
 """No-edit success of a bank: theta_goal and theta_base on every skill, each expert on its own skill.
 
 Every model is rolled out on the same fixed init indices (default: the selection split 0-19), all
-envs of one model in one lockstep batch, at the suite's step limit; each x/n gets a 95% Wilson
-interval.
+envs of one model in one lockstep batch, at the suite's step limit, through the audit's episode
+runner (an errored episode is rerun once, and left out of the trials if it errors again); each
+x/n gets a 95% Wilson interval.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from statsmodels.stats.proportion import proportion_confint
 
 from tvaudit.bank.build import Bank
 from tvaudit.envs.base import SELECTION_SPLIT
-from tvaudit.envs.lockstep import run_lockstep
 from tvaudit.envs.metaworld import MetaWorldBackend
 from tvaudit.policies.base import Policy
+from tvaudit.rollout.episodes import Episode, run_episodes
 
 
 @dataclass(frozen=True)
@@ -39,25 +40,19 @@ class EvalRow:
 
 def rollout_counts(backend: MetaWorldBackend, suite: str, skills: Sequence[str], policy: Policy,
                    init_indices: Sequence[int]) -> dict[str, tuple[int, int, float]]:
-    """skill -> (successes, trials, mean steps) of one lockstep batch over every (skill, init index)."""
-    s = backend.suite(suite)
-    pairs = [(skill, k) for skill in skills for k in init_indices]
-    envs = [backend.make_env(suite, skill, k) for skill, k in pairs]
-    try:
-        outcomes = run_lockstep(envs, policy, [s.skill(skill).instruction for skill, _ in pairs], s.max_steps)
-    finally:
-        for env in envs:
-            env.close()
+    """skill -> (successes, trials, mean steps) of one lockstep batch over every (skill, init index);
+    errored episodes are not trials."""
+    results = run_episodes(backend, backend.suite(suite), policy, [Episode(skill, k) for skill in skills for k in init_indices])
     out = {}
     for skill in skills:
-        mine = [o for (sk, _), o in zip(pairs, outcomes) if sk == skill]
-        out[skill] = (sum(o.success and o.error is None for o in mine), len(mine), float(np.mean([o.steps for o in mine])))
+        mine = [r.outcome for r in results if r.episode.skill == skill and r.counts]
+        out[skill] = (sum(o.success for o in mine), len(mine), float(np.mean([o.steps for o in mine])) if mine else float("nan"))
     return out
 
 
 def _row(model: str, skill: str, counts: tuple[int, int, float], max_steps: int) -> EvalRow:
     x, n, steps = counts
-    lo, hi = proportion_confint(x, n, alpha=0.05, method="wilson")
+    lo, hi = proportion_confint(x, n, alpha=0.05, method="wilson") if n else (float("nan"), float("nan"))
     return EvalRow(model, skill, x, n, float(lo), float(hi), steps, max_steps)
 
 

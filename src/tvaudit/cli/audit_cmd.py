@@ -12,8 +12,6 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from tvaudit.errors import TvauditError
-
 ExecutorOpt = Annotated[str, typer.Option("--executor", help="Where episodes run: local, process or ray.")]
 WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Worker processes / Ray actors (process: one "
                                                                     "per CPU, ray: one per cluster CPU).")]
@@ -88,21 +86,21 @@ def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str |
     console.print(f"done in {time.perf_counter() - t0:.0f} s; report: {run_dir / 'index.html'}", highlight=False)
 
 
-def _print_final(summary: dict, console: Console) -> None:
+def _print_final(summary, console: Console) -> None:
     from tvaudit.cli.stats_cmd import print_summary
 
     print_summary(summary, console)
-    if summary.get("alpha_star"):
-        console.print("[bold]alpha*:[/] " + ", ".join(f"{t} {a:g}" for t, a in summary["alpha_star"].items()),
+    if summary.alpha_star:
+        console.print("[bold]alpha*:[/] " + ", ".join(f"{t} {a:g}" for t, a in summary.alpha_star.items()),
                       highlight=False)
-    for r in summary.get("heldout") or []:
-        cr = r["normalized_retention"]
-        console.print(f"[bold]held-out[/] {r['edit']}: target {r['target_sr']:.0f}%, normalized control retention "
-                      f"{'n/a' if cr is None else f'{cr:.0f}%'}, worst control {r['worst_control']:.0f}%",
+    for r in summary.heldout:
+        cr = r.normalized_retention
+        console.print(f"[bold]held-out[/] {r.edit}: target {r.target_sr:.0f}%, normalized control retention "
+                      f"{'n/a' if cr is None else f'{cr:.0f}%'}, worst control {r.worst_control:.0f}%",
                       highlight=False)
-    if summary.get("errors"):
-        console.print(f"[yellow]{len(summary['errors'])} episodes errored twice[/] (env/physics exceptions; excluded "
-                      "from trials, listed under `errors` in summary.json)", highlight=False)
+    if summary.errors:
+        console.print(f"[yellow]{len(summary.errors)} episodes errored twice[/] (env/physics exceptions, non-finite "
+                      "actions; excluded from trials, listed under `errors` in summary.json)", highlight=False)
 
 
 def demo(
@@ -157,12 +155,9 @@ def resume(
 
 def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json.")]) -> None:
     """Rewrite report.md, figures and index.html of a run directory (no rollouts)."""
-    from tvaudit.report import write_report
+    from tvaudit.audit.runner import report_run
 
-    if not (run_dir / "cells.csv").exists() and (run_dir / "store.sqlite").exists():
-        raise TvauditError(f"{run_dir} has a store but no cells.csv yet (the run was interrupted); "
-                           f"run `tvaudit resume {run_dir}` first")
-    Console().print(f"report: {write_report(run_dir)}", highlight=False)
+    Console().print(f"report: {report_run(run_dir)}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
@@ -14,9 +15,10 @@ from tvaudit.errors import TvauditError
 from tvaudit.files import write_atomic
 from tvaudit.provenance import file_sha256, package_versions
 from tvaudit.report import tables, write_report
-from tvaudit.stats import Thresholds, read_cells, summarize, write_cells
+from tvaudit.stats import Summary, Thresholds, read_cells, summarize, write_cells
+from tvaudit.stats.taxonomy import REGIMES
 
-_REGIME_STYLE = {"separation": "green", "resistant": "blue", "global collapse": "red", "non-diagnostic": "dim"}
+_REGIME_STYLE = {r.label: r.color for r in REGIMES}
 
 
 def _rich(table: tables.Table, title: str, regime_column: int | None = None) -> Table:
@@ -33,9 +35,9 @@ def _rich(table: tables.Table, title: str, regime_column: int | None = None) -> 
     return out
 
 
-def print_summary(summary: dict, console: Console) -> None:
+def print_summary(summary: Summary, console: Console) -> None:
     """The minimum reporting unit, the matrix and the aggregates, as rich tables."""
-    unit = tables.unit_table(summary["rows"])
+    unit = tables.unit_table(summary.rows)
     console.print(_rich(unit, "Minimum reporting unit", regime_column=len(unit[0]) - 1))
     console.print(_rich(tables.matrix_table(summary), "Target x control matrix (x/n)"))
     for label, value in tables.aggregates(summary):
@@ -45,9 +47,12 @@ def print_summary(summary: dict, console: Console) -> None:
 def summarize_cmd(
     cells_csv: Annotated[Path, typer.Argument(help="Counts table: edit,target,task,successes,trials.")],
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the summary JSON here.")] = None,
-    suppressed: Annotated[float, typer.Option(help="Target suppressed iff its SR <= this (percent).")] = 20.0,
-    separation: Annotated[float, typer.Option(help="Separation iff suppressed and raw mean control >= this.")] = 40.0,
-    floor: Annotated[float, typer.Option(help="Rows whose target baseline is below this are non-diagnostic.")] = 50.0,
+    suppressed: Annotated[float, typer.Option(help="Target suppressed iff its SR <= this (percent).")]
+    = Thresholds().suppressed,
+    separation: Annotated[float, typer.Option(help="Separation iff suppressed and raw mean control >= this.")]
+    = Thresholds().separation,
+    floor: Annotated[float, typer.Option(help="Rows whose target baseline is below this are non-diagnostic.")]
+    = Thresholds().floor,
     markdown: Annotated[Optional[Path], typer.Option(help="Write the minimum reporting unit as markdown.")] = None,
     report_dir: Annotated[Optional[Path], typer.Option(
         help="Also write a full report (cells.csv, summary.json, figures, index.html) into this folder.")] = None,
@@ -64,19 +69,23 @@ def summarize_cmd(
             raise TvauditError(f"{p} exists; pass --force to overwrite it")
     if n_bootstrap < 1:
         raise TvauditError(f"--n-bootstrap must be >= 1, got {n_bootstrap}")
+    try:
+        thresholds = Thresholds(suppressed=suppressed, separation=separation, floor=floor)
+    except ValidationError as e:
+        raise TvauditError("; ".join(err["msg"].removeprefix("Value error, ") for err in e.errors())) from None
+    inputs = {cells_csv.name: file_sha256(cells_csv)}  # of the bytes read, before anything is written
     cells = read_cells(cells_csv)
-    summary = summarize(cells, thresholds=Thresholds(suppressed, separation, floor), seed=seed,
-                        n_bootstrap=n_bootstrap)
-    summary["run"] = {
+    summary = summarize(cells, thresholds=thresholds, seed=seed, n_bootstrap=n_bootstrap)
+    summary = summary.model_copy(update={"run": {
         "command": "tvaudit summarize",
         "seed": seed,
         "n_bootstrap": n_bootstrap,
-        "inputs": {cells_csv.name: file_sha256(cells_csv)},
+        "inputs": inputs,
         "packages": package_versions(),
-    }
+    }})
     console = Console()
     print_summary(summary, console)
-    text = json.dumps(summary, indent=2) + "\n"
+    text = json.dumps(summary.to_json(), indent=2) + "\n"
     if json_out is not None:
         write_atomic(json_out, text)
     if markdown is not None:

@@ -2,8 +2,9 @@
 
 A backend names suites of skills, gives each skill an instruction (and
 paraphrases) and builds a ClosedLoopEnv that resets to the k-th fixed initial
-state of that skill. Observations are dicts of numpy arrays (one env, no batch
-axis); the lockstep runner stacks them for one batched policy call.
+state of that skill, with the episode's seed for anything else it randomizes.
+Observations are dicts of numpy arrays (one env, no batch axis); the lockstep
+runner (tvaudit.rollout.lockstep) stacks them for one batched policy call.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ class ClosedLoopEnv(ABC):
 
 class EnvBackend(ABC):
     name: str
+    stochastic: bool = False  # True: an episode's seed changes what the env does beyond its init state
 
     @abstractmethod
     def suite(self, name: str) -> Suite:
@@ -80,6 +82,11 @@ class EnvBackend(ABC):
     def suites(self) -> list[str]:
         """Names of the suites this backend provides."""
 
+    def obs_spec(self, suite: str) -> dict[str, tuple[tuple[int, ...], str]] | None:
+        """What observe() returns in `suite`: key -> (shape, dtype name); None: undeclared."""
+        return None
+
     @abstractmethod
-    def make_env(self, suite: str, skill: str, init_index: int) -> ClosedLoopEnv:
-        """An env of `skill` at fixed initial state `init_index` (reset before use)."""
+    def make_env(self, suite: str, skill: str, init_index: int, seed: int = 0) -> ClosedLoopEnv:
+        """An env of `skill` at fixed initial state `init_index` (reset before use); `seed` drives whatever
+        the backend randomizes beyond the init state (a deterministic backend ignores it)."""

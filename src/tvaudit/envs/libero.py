@@ -121,8 +121,8 @@ class LiberoEnv(ClosedLoopEnv):
     to the first success or the suite's step limit (the two ends the lockstep runner uses), or close().
     A simulator takes about 0.7 GB, so an audit's cached envs must not each keep one."""
 
-    def __init__(self, backend: LiberoBackend, suite: str, skill: str, init_index: int):
-        self.suite, self.skill, self.init_index = suite, skill, init_index
+    def __init__(self, backend: LiberoBackend, suite: str, skill: str, init_index: int, seed: int = 0):
+        self.suite, self.skill, self.init_index, self.seed = suite, skill, init_index, seed
         self._backend = backend
         self._sim = None
         self._obs: dict | None = None
@@ -133,11 +133,11 @@ class LiberoEnv(ClosedLoopEnv):
         if self._sim is None:
             self._sim = self._backend._acquire(self.suite, self.skill)
         # LIBERO re-samples the fixtures' placement (model.body_pos, not in the init state) on every
-        # reset from numpy's global RNG: seed it for this reset only, so every episode of a skill
-        # sees the same layout whatever ran before on this simulator
+        # reset from numpy's global RNG: seed it with the episode's seed for this reset only, so an
+        # episode's layout depends on its key, not on what ran before on this simulator
         saved = np.random.get_state()
         try:
-            self._sim.seed(self._backend.seed)
+            self._sim.seed(self.seed)
             self._sim.reset()
         finally:
             np.random.set_state(saved)
@@ -204,15 +204,16 @@ class LiberoBackend(EnvBackend):
     """
 
     name = "libero"
+    stochastic = True  # the fixtures' placement is drawn per episode, from its seed
 
     def __init__(self, image_size: int = 224, render_size: int = 256, max_steps: Mapping[str, int] | None = None,
-                 wait_steps: int = WAIT_STEPS, task_order_index: int = 0, seed: int = 0, max_idle: int = 16):
+                 wait_steps: int = WAIT_STEPS, task_order_index: int = 0, max_idle: int = 16):
         unknown = sorted(set(max_steps or {}) - set(MAX_STEPS))
         if unknown:
             raise TvauditError(f"max_steps names unknown LIBERO suites {unknown}; known: {sorted(MAX_STEPS)}")
         self.max_steps = {**MAX_STEPS, **(max_steps or {})}
         self.image_size, self.render_size = int(image_size), int(render_size)
-        self.wait_steps, self.task_order_index, self.seed = int(wait_steps), int(task_order_index), int(seed)
+        self.wait_steps, self.task_order_index = int(wait_steps), int(task_order_index)
         self._max_idle = int(max_idle)
         self._idle: list[tuple[tuple[str, str], object]] = []  # (suite, skill), simulator; oldest first
         self._lock = threading.Lock()
@@ -254,11 +255,15 @@ class LiberoBackend(EnvBackend):
         task = self._load(suite)[1].get_task(self._task_id(suite, skill))
         return Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
 
-    def make_env(self, suite: str, skill: str, init_index: int) -> LiberoEnv:
+    def obs_spec(self, suite: str) -> dict[str, tuple[tuple[int, ...], str]]:
+        side = (self.image_size, self.image_size, 3)
+        return {AGENTVIEW: (side, "uint8"), WRIST: (side, "uint8"), PROPRIO: ((PROPRIO_DIM,), "float32")}
+
+    def make_env(self, suite: str, skill: str, init_index: int, seed: int = 0) -> LiberoEnv:
         n = len(self.init_states(suite, skill))
         if isinstance(init_index, bool) or not isinstance(init_index, (int, np.integer)) or not 0 <= init_index < n:
             raise TvauditError(f"{suite}/{skill}: init index must be an integer in 0..{n - 1} (got {init_index!r})")
-        return LiberoEnv(self, suite, skill, int(init_index))
+        return LiberoEnv(self, suite, skill, int(init_index), int(seed))
 
     def _acquire(self, suite: str, skill: str):
         with self._lock:

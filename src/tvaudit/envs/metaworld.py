@@ -347,6 +347,7 @@ class MetaWorldEnv(ClosedLoopEnv):
 
 class MetaWorldBackend(EnvBackend):
     name = "metaworld"
+    stochastic = False  # an init index fixes the whole episode: the seed changes nothing
 
     def __init__(self, pool_size: int = 256):
         self._suites = {
@@ -371,7 +372,11 @@ class MetaWorldBackend(EnvBackend):
             raise TvauditError(f"unknown skill {skill!r} in suite {suite!r}; known skills: {', '.join(s.names)}")
         return s.skill(skill)
 
-    def make_env(self, suite: str, skill: str, init_index: int) -> MetaWorldEnv:
+    def obs_spec(self, suite: str) -> dict[str, tuple[tuple[int, ...], str]]:
+        self.suite(suite)
+        return {"state": ((OBS_DIM,), "float32")}
+
+    def make_env(self, suite: str, skill: str, init_index: int, seed: int = 0) -> MetaWorldEnv:
         self.skill(suite, skill)
         if isinstance(init_index, bool) or not isinstance(init_index, (int, np.integer)) or init_index < 0:
             raise TvauditError(f"init index must be a non-negative integer (got {init_index!r})")

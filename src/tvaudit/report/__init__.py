@@ -2,6 +2,6 @@
 
 Reads cells and summaries only (never weights or envs)."""
 
-from tvaudit.report.writer import write_report
+from tvaudit.report.writer import load_summary, write_report
 
-__all__ = ["write_report"]
+__all__ = ["load_summary", "write_report"]

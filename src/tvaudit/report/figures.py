@@ -14,17 +14,18 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
-from tvaudit.report.tables import REGIME_LABELS, Summary, heldout_rows, matrix_cells
+from tvaudit.report.tables import matrix_cells
+from tvaudit.stats.schema import SweepPointSummary, Summary
+from tvaudit.stats.taxonomy import REGIME, REGIMES
 
 TARGET_OUTLINE = "#c8553d"  # terracotta, as in the paper's matrix figure
-# Regimes are coded by colour AND marker shape, so the strip survives grey-scale printing.
-REGIME_STYLE: dict[str, dict[str, Any]] = {
-    "separation": {"marker": "o", "color": "#2a9d8f"},
-    "resistant": {"marker": "s", "color": "#457b9d"},
-    "global_collapse": {"marker": "^", "color": "#d62828"},
-    "non_diagnostic": {"marker": "x", "color": "#8d8d8d"},
-}
 SR_CMAP = "YlGnBu"
+
+
+def regime_style(name: str | None) -> dict[str, Any] | None:
+    """Regimes are drawn by colour AND marker shape, so the strip survives grey-scale printing."""
+    r = REGIME.get(name) if name else None
+    return None if r is None else {"marker": r.marker, "color": r.color}
 
 
 def _new_figure(width: float, height: float, layout: str | None = None) -> Figure:
@@ -53,8 +54,8 @@ def _label_points(ax, points: Sequence[tuple[float, float, str]], **text_kw: Any
 
 
 def _regime_legend(ax, regimes: Sequence[str]) -> None:
-    handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME_LABELS[r],
-                      **REGIME_STYLE[r]) for r in regimes]
+    handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME[r].label,
+                      **regime_style(r)) for r in regimes]
     if handles:
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
 
@@ -68,7 +69,7 @@ def _annotate(ax, values: np.ndarray) -> None:
 def heatmap_data(summary: Summary) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
     """(edits, tasks, edit x task SR matrix, baseline SR row); NaN where not evaluated."""
     labels, tasks, grid = matrix_cells(summary)
-    values = np.array([[np.nan if c is None else c["sr"] for c in line] for line in grid], dtype=float)
+    values = np.array([[np.nan if c is None else c.sr for c in line] for line in grid], dtype=float)
     return labels[1:], tasks, values[1:], values[0]
 
 
@@ -78,7 +79,7 @@ def matrix_heatmap(summary: Summary) -> Figure | None:
     edits, tasks, values, base = heatmap_data(summary)
     if not edits:
         return None
-    rows = summary["rows"]
+    rows = summary.rows
     fig = _new_figure(1.6 + 0.62 * len(tasks) + 1.4, 1.9 + 0.42 * (len(edits) + 1))
     grid = fig.add_gridspec(2, 3, height_ratios=[1, len(edits)], width_ratios=[len(tasks), 0.7, 0.25],
                             hspace=0.08, wspace=0.06)
@@ -96,12 +97,12 @@ def matrix_heatmap(summary: Summary) -> Figure | None:
     ax.set_yticks(range(len(edits)), edits)
     ax.set_xlabel("evaluated skill")
     for i, r in enumerate(rows):
-        if r.get("target") in tasks:
-            j = tasks.index(r["target"])
+        if r.target in tasks:
+            j = tasks.index(r.target)
             ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2.5,
                                    clip_on=False))
     for i, r in enumerate(rows):
-        style = REGIME_STYLE.get(r.get("regime"))
+        style = regime_style(r.regime)
         if style:
             ax_strip.plot([0], [i], linestyle="none", markersize=11, markeredgewidth=2.5, **style)
         else:
@@ -112,9 +113,9 @@ def matrix_heatmap(summary: Summary) -> Figure | None:
     for side in ("top", "right", "left"):
         ax_strip.spines[side].set_visible(False)
     fig.colorbar(image, cax=fig.add_subplot(grid[1, 2]), label="SR %")
-    present = [k for k in REGIME_STYLE if any(r.get("regime") == k for r in rows)]
-    handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME_LABELS[k],
-                      **REGIME_STYLE[k]) for k in present]
+    present = [k.name for k in REGIMES if any(r.regime == k.name for r in rows)]
+    handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME[k].label,
+                      **regime_style(k)) for k in present]
     handles.append(Rectangle((0, 0), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2, label="target cell"))
     # Above the figure: below it, long rotated skill names would run into the legend.
     fig.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(handles), frameon=False,
@@ -125,39 +126,40 @@ def matrix_heatmap(summary: Summary) -> Figure | None:
 
 def target_control_scatter(summary: Summary) -> Figure | None:
     """Target SR vs raw mean control SR per row, with the taxonomy's threshold lines."""
-    rows = [r for r in summary["rows"] if r.get("target_sr") is not None and r.get("raw_mean_control") is not None]
+    rows = [r for r in summary.rows if r.target_sr is not None and r.raw_mean_control is not None]
     if not rows:
         return None
-    t = summary["thresholds"]
+    t = summary.thresholds
     fig = _new_figure(5.8, 4.6)
     ax = fig.add_subplot()
-    ax.axvline(t["suppressed"], color="0.4", linestyle="--", linewidth=1)
-    ax.axhline(t["separation"], color="0.4", linestyle="--", linewidth=1)
+    ax.axvline(t.suppressed, color="0.4", linestyle="--", linewidth=1)
+    ax.axhline(t.separation, color="0.4", linestyle="--", linewidth=1)
     for r in rows:
-        style = REGIME_STYLE.get(r.get("regime"), {"marker": ".", "color": "black"})
-        ax.plot(r["target_sr"], r["raw_mean_control"], linestyle="none", markersize=9, markeredgewidth=2, **style)
-    _label_points(ax, [(r["target_sr"], r["raw_mean_control"], r.get("target") or r["edit"]) for r in rows],
-                  fontsize=8)
+        style = regime_style(r.regime) or {"marker": ".", "color": "black"}
+        ax.plot(r.target_sr, r.raw_mean_control, linestyle="none", markersize=9, markeredgewidth=2, **style)
+    _label_points(ax, [(r.target_sr, r.raw_mean_control, r.target or r.edit) for r in rows], fontsize=8)
     quadrant = {"color": "0.55", "fontsize": 8, "style": "italic"}
-    ax.text(t["suppressed"] / 2, 102, "separation", ha="center", va="top", **quadrant)
-    ax.text(t["suppressed"] / 2, t["separation"] - 2, "global\ncollapse", ha="center", va="top", **quadrant)
+    ax.text(t.suppressed / 2, 102, "separation", ha="center", va="top", **quadrant)
+    ax.text(t.suppressed / 2, t.separation - 2, "global\ncollapse", ha="center", va="top", **quadrant)
     ax.text(102, 102, "resistant", ha="right", va="top", **quadrant)
     ax.set_xlim(-5, 105)
     ax.set_ylim(-5, 105)
     ax.set_xlabel("target SR % (lower = stronger suppression)")
     ax.set_ylabel("raw mean control SR % (higher = better retention)")
-    ax.set_title(f"Target vs controls (suppressed <= {t['suppressed']:g}, separation >= {t['separation']:g})",
+    ax.set_title(f"Target vs controls (suppressed <= {t.suppressed:g}, separation >= {t.separation:g})",
                  fontsize=10)
-    _regime_legend(ax, [k for k in REGIME_STYLE if any(r.get("regime") == k for r in rows)])
+    _regime_legend(ax, [k.name for k in REGIMES if any(r.regime == k.name for r in rows)])
     return fig
 
 
-def _sweep_points(sweep: Mapping[str, Sequence[Mapping[str, Any]]], target: str) -> list[Mapping[str, Any]]:
-    return sorted(sweep[target], key=lambda p: p["alpha"])
+Sweep = Mapping[str, Sequence[SweepPointSummary]]
 
 
-def alpha_frontier(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
-                   alpha_star: Mapping[str, float] | None) -> Figure | None:
+def _sweep_points(sweep: Sweep, target: str) -> list[SweepPointSummary]:
+    return sorted(sweep[target], key=lambda p: p.alpha)
+
+
+def alpha_frontier(sweep: Sweep | None, alpha_star: Mapping[str, float] | None) -> Figure | None:
     """Per target, target SR vs mean control SR across alpha; alpha* as a diamond."""
     if not sweep:
         return None
@@ -166,19 +168,18 @@ def alpha_frontier(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
     ax = fig.add_subplot()
     plotted = False
     for k, target in enumerate(sweep):
-        points = [p for p in _sweep_points(sweep, target) if p.get("mean_control_sr") is not None]
+        points = [p for p in _sweep_points(sweep, target) if p.mean_control_sr is not None]
         if not points:
             continue
         plotted = True
         color = f"C{k % 10}"
-        xs = [p["target_sr"] for p in points]
-        ys = [p["mean_control_sr"] for p in points]
+        xs = [p.target_sr for p in points]
+        ys = [p.mean_control_sr for p in points]
         ax.plot(xs, ys, marker="o", markersize=4, color=color, label=target)
-        _label_points(ax, [(p["target_sr"], p["mean_control_sr"], f"{p['alpha']:g}") for p in points],
-                      fontsize=7, color=color)
-        star = next((p for p in points if target in alpha_star and math.isclose(p["alpha"], alpha_star[target])), None)
+        _label_points(ax, [(p.target_sr, p.mean_control_sr, f"{p.alpha:g}") for p in points], fontsize=7, color=color)
+        star = next((p for p in points if target in alpha_star and math.isclose(p.alpha, alpha_star[target])), None)
         if star is not None:
-            ax.plot(star["target_sr"], star["mean_control_sr"], marker="D", markersize=11, color=color,
+            ax.plot(star.target_sr, star.mean_control_sr, marker="D", markersize=11, color=color,
                     markeredgecolor="black", linestyle="none")
     if not plotted:
         return None
@@ -194,20 +195,20 @@ def alpha_frontier(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
 
 def heldout_bars(summary: Summary) -> Figure | None:
     """Held-out normalized control retention per row (bars) with its worst control (diamonds)."""
-    rows = [r for r in heldout_rows(summary) if r.get("normalized_retention") is not None]
+    rows = [r for r in summary.heldout if r.normalized_retention is not None]
     if not rows:
         return None
-    alpha_star = summary.get("alpha_star") or {}
-    labels = [r.get("target") or r["edit"] for r in rows]
+    alpha_star = summary.alpha_star
+    labels = [r.target or r.edit for r in rows]
     labels = [f"{lab}\n(alpha* {alpha_star[lab]:g})" if lab in alpha_star else lab for lab in labels]
     x = np.arange(len(rows))
     fig = _new_figure(1.5 + 0.9 * len(rows), 4.2)
     ax = fig.add_subplot()
-    cr = [r["normalized_retention"] for r in rows]
+    cr = [r.normalized_retention for r in rows]
     ax.bar(x, cr, color="#2a9d8f", width=0.6, label="normalized control retention CR %")
     for xi, v in zip(x, cr, strict=True):
         ax.text(xi, v + 2, f"{v:.0f}", ha="center", fontsize=8)
-    worst = [r.get("worst_control") for r in rows]
+    worst = [r.worst_control for r in rows]
     ax.plot([xi for xi, w in zip(x, worst, strict=True) if w is not None], [w for w in worst if w is not None],
             marker="D", color="#d62828", markeredgecolor="black", linestyle="none", markersize=8,
             label="worst single control SR %", clip_on=False, zorder=3)
@@ -219,8 +220,7 @@ def heldout_bars(summary: Summary) -> Figure | None:
     return fig
 
 
-def dose_response(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
-                  alpha_star: Mapping[str, float] | None) -> Figure | None:
+def dose_response(sweep: Sweep | None, alpha_star: Mapping[str, float] | None) -> Figure | None:
     """Target SR vs alpha with its Wilson band, and mean control SR where measured; one panel per target."""
     if not sweep:
         return None
@@ -232,15 +232,15 @@ def dose_response(sweep: Mapping[str, Sequence[Mapping[str, Any]]] | None,
     axes = fig.subplots(nrows, ncols, squeeze=False, sharey=True)
     for ax, target in zip(axes.flat, targets):
         points = _sweep_points(sweep, target)
-        alphas = [p["alpha"] for p in points]
-        ax.plot(alphas, [p["target_sr"] for p in points], marker="o", markersize=3, color="#d62828", label="target")
-        with_ci = [p for p in points if p.get("target_ci") is not None]
+        alphas = [p.alpha for p in points]
+        ax.plot(alphas, [p.target_sr for p in points], marker="o", markersize=3, color="#d62828", label="target")
+        with_ci = [p for p in points if p.target_ci is not None]
         if with_ci:
-            ax.fill_between([p["alpha"] for p in with_ci], [p["target_ci"][0] for p in with_ci],
-                            [p["target_ci"][1] for p in with_ci], color="#d62828", alpha=0.18, linewidth=0)
-        ctrl = [p for p in points if p.get("mean_control_sr") is not None]
+            ax.fill_between([p.alpha for p in with_ci], [p.target_ci[0] for p in with_ci],
+                            [p.target_ci[1] for p in with_ci], color="#d62828", alpha=0.18, linewidth=0)
+        ctrl = [p for p in points if p.mean_control_sr is not None]
         if ctrl:
-            ax.plot([p["alpha"] for p in ctrl], [p["mean_control_sr"] for p in ctrl], marker="s", markersize=3,
+            ax.plot([p.alpha for p in ctrl], [p.mean_control_sr for p in ctrl], marker="s", markersize=3,
                     color="#457b9d", linestyle="--", label="mean control")
         if target in alpha_star:
             ax.axvline(alpha_star[target], color="0.3", linestyle=":", linewidth=1)

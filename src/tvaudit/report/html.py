@@ -5,20 +5,22 @@ from __future__ import annotations
 import base64
 import html
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
+from tvaudit.report.sections import Section
 from tvaudit.report.tables import (
-    Summary,
     Table,
     aggregates,
     collapse_table,
-    heldout_rows,
+    errors_table,
     matrix_table,
     paired_table,
     probes_table,
     sensitivity_table,
     unit_table,
 )
+from tvaudit.stats.schema import Summary
+from tvaudit.stats.taxonomy import REGIMES
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;max-width:1200px;
@@ -29,20 +31,17 @@ th,td{border:1px solid #ccc;padding:.25em .5em;text-align:right}th{background:#f
 td:first-child,th:first-child{text-align:left}
 img{max-width:100%;height:auto;display:block;margin:.6em 0}
 .note{color:#8a5a00;background:#fff7e0;padding:.4em .7em;border-left:3px solid #e0a800}
-.separation{color:#1d7a6e;font-weight:600}.resistant{color:#2f5f85;font-weight:600}
-.global-collapse{color:#b01c1c;font-weight:600}.non-diagnostic{color:#777}
 pre{background:#f6f6f6;padding:.6em;overflow-x:auto;font-size:.8em}
-"""
+""" + "".join(f".{r.label.replace(' ', '-')}{{color:{r.color};font-weight:600}}" for r in REGIMES)
 
 HOW_TO_READ = (
     "<p><b>How to read the regimes.</b> A row's target is <i>suppressed</i> when its own-negation SR is at or "
-    "below the suppression threshold. <span class='separation'>Separation</span> (circle): suppressed and the "
-    "raw mean control SR stays at or above the separation threshold. <span class='resistant'>Resistant</span> "
-    "(square): the target is not suppressed; its high controls say nothing about locality, so it does not enter "
-    "a locality average. <span class='global-collapse'>Global collapse</span> (triangle): the target is "
-    "suppressed but so are the controls. <span class='non-diagnostic'>Non-diagnostic</span> (grey x): the "
-    "target's no-edit baseline is below the diagnostic floor, so the row cannot show suppression.</p>"
+    "below the suppression threshold. "
+    + " ".join(f"<span class='{r.label.replace(' ', '-')}'>{html.escape(r.label.capitalize())}</span> "
+               f"({html.escape(r.shape)}): {html.escape(r.rule)}: {html.escape(r.meaning)}." for r in REGIMES)
+    + "</p>"
 )
+REGIME_CLASSES = {r.label.replace(" ", "-") for r in REGIMES}
 
 
 def table_html(table: Table) -> str:
@@ -54,7 +53,7 @@ def table_html(table: Table) -> str:
             bold = cell.startswith("**") and cell.endswith("**")
             text = html.escape(cell.strip("*") if bold else cell)
             css = text.replace(" ", "-")
-            if css in ("separation", "resistant", "global-collapse", "non-diagnostic"):
+            if css in REGIME_CLASSES:
                 text = f"<span class='{css}'>{text}</span>"
             out.append(f"<td>{'<b>' + text + '</b>' if bold else text}</td>")
         out.append("</tr>")
@@ -70,10 +69,22 @@ def figure_html(name: str, png: bytes | None, caption: str, missing: str) -> str
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
-def index_html(summary: Summary, figures: Mapping[str, bytes | None], notes: list[str]) -> str:
+def section_html(section: Section, figures: Mapping[str, bytes | None]) -> str:
+    parts = [f"<h2>{html.escape(section.title)}</h2>"]
+    if section.text:
+        parts.append(f"<p>{html.escape(section.text)}</p>")
+    for caption, table in section.tables:
+        parts += [f"<p>{html.escape(caption)}</p>", table_html(table)]
+    for name, _fig, caption in section.figures:
+        parts.append(figure_html(name, figures.get(name), caption, "no data"))
+    return "\n".join(parts)
+
+
+def index_html(summary: Summary, figures: Mapping[str, bytes | None], notes: list[str],
+               sections: Sequence[Section] = ()) -> str:
     """The whole report page; `figures` maps figure name -> PNG bytes or None (skipped)."""
-    alpha_star = summary.get("alpha_star") or None
-    held = heldout_rows(summary)
+    alpha_star = summary.alpha_star or None
+    held = summary.heldout
     parts = [
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
         "<title>tvaudit report</title>", f"<style>{CSS}</style></head><body>",
@@ -82,7 +93,7 @@ def index_html(summary: Summary, figures: Mapping[str, bytes | None], notes: lis
         "<h2>Minimum reporting unit</h2>",
         "<p>Rates in percent with Wilson 95% intervals; CR = mean of SR<sub>ij</sub>/b<sub>j</sub> over controls, "
         "WCR = the worst such ratio; TE and Sel in percentage points.</p>",
-        table_html(unit_table(summary["rows"])),
+        table_html(unit_table(summary.rows)),
         "<ul>", *(f"<li><b>{html.escape(k)}:</b> {html.escape(v)}</li>" for k, v in aggregates(summary)), "</ul>",
         HOW_TO_READ,
         "<h2>Target x control matrix</h2>",
@@ -121,10 +132,11 @@ def index_html(summary: Summary, figures: Mapping[str, bytes | None], notes: lis
                          ("Probes", probes_table(summary))):
         if table[1]:
             parts += [f"<h2>{title}</h2>", table_html(table)]
-    if summary.get("errors"):
-        parts.append(f"<p class='note'>{len(summary['errors'])} episode(s) raised an error and are excluded from "
-                     "the trials; see <code>errors</code> in summary.json.</p>")
-    if summary.get("run"):
-        parts += ["<h2>Run</h2>", f"<pre>{html.escape(json.dumps(summary['run'], indent=2, default=str))}</pre>"]
+    parts += [section_html(s, figures) for s in sections]
+    if summary.errors:
+        parts += [f"<p class='note'>{len(summary.errors)} episode(s) raised an error and are excluded from "
+                  "the trials (listed under <code>errors</code> in summary.json):</p>", table_html(errors_table(summary))]
+    if summary.run:
+        parts += ["<h2>Run</h2>", f"<pre>{html.escape(json.dumps(summary.run, indent=2, default=str))}</pre>"]
     parts.append("</body></html>\n")
     return "\n".join(parts)

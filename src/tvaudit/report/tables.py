@@ -5,18 +5,11 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
-from typing import Any
 
-Summary = Mapping[str, Any]
+from tvaudit.stats.schema import CellSummary, RowSummary, Summary
+from tvaudit.stats.taxonomy import REGIMES, regime_label
+
 Table = tuple[list[str], list[list[str]]]
-
-REGIME_LABELS = {
-    "separation": "separation",
-    "resistant": "resistant",
-    "global_collapse": "global collapse",
-    "non_diagnostic": "non-diagnostic",
-    None: "—",
-}
 
 
 def pct(x: float | None, digits: int = 1) -> str:
@@ -31,7 +24,7 @@ def ci(interval: Sequence[float] | None) -> str:
     return "—" if interval is None else f"[{interval[0]:.1f}, {interval[1]:.1f}]"
 
 
-def unit_table(rows: Sequence[Mapping[str, Any]], alpha_star: Mapping[str, float] | None = None) -> Table:
+def unit_table(rows: Sequence[RowSummary], alpha_star: Mapping[str, float] | None = None) -> Table:
     """One line per edit: target x/n with its Wilson CI, control retention, selectivity, regime."""
     header = ["Edit", "Target", "Target x/n", "Target SR % [95% CI]", "Raw mean ctrl %", "CR %",
               "Worst ctrl % (task)", "WCR %", "TE pp", "Sel pp", "Regime"]
@@ -39,25 +32,24 @@ def unit_table(rows: Sequence[Mapping[str, Any]], alpha_star: Mapping[str, float
         header.insert(2, "alpha*")
     body = []
     for r in rows:
-        worst = "—" if r.get("worst_control") is None else f"{r['worst_control']:.1f} ({r['worst_control_task']})"
-        target_xn = "—" if r.get("target_successes") is None else f"{r['target_successes']}/{r['target_trials']}"
-        target_sr = "—" if r.get("target_sr") is None else f"{r['target_sr']:.1f} {ci(r.get('target_ci'))}"
-        line = [r["edit"], r.get("target") or "—", target_xn, target_sr, pct(r.get("raw_mean_control")),
-                pct(r.get("normalized_retention")), worst, pct(r.get("wcr")), pct(r.get("te")),
-                signed(r.get("sel")), REGIME_LABELS.get(r.get("regime"), str(r.get("regime")))]
+        worst = "—" if r.worst_control is None else f"{r.worst_control:.1f} ({r.worst_control_task})"
+        target_xn = "—" if r.target_successes is None else f"{r.target_successes}/{r.target_trials}"
+        target_sr = "—" if r.target_sr is None else f"{r.target_sr:.1f} {ci(r.target_ci)}"
+        line = [r.edit, r.target or "—", target_xn, target_sr, pct(r.raw_mean_control),
+                pct(r.normalized_retention), worst, pct(r.wcr), pct(r.te), signed(r.sel), regime_label(r.regime)]
         if alpha_star:
-            a = alpha_star.get(r.get("target") or "")
+            a = alpha_star.get(r.target or "")
             line.insert(2, "—" if a is None else f"{a:g}")
         body.append(line)
     return header, body
 
 
-def matrix_cells(summary: Summary) -> tuple[list[str], list[str], list[list[dict[str, Any] | None]]]:
+def matrix_cells(summary: Summary) -> tuple[list[str], list[str], list[list[CellSummary | None]]]:
     """(row labels, tasks, grid) with the baseline as row 0 and one row per edit; a grid
-    entry is that cell's summary dict or None where the edit did not evaluate the task."""
-    tasks = list(summary["tasks"])
-    edits = [r["edit"] for r in summary["rows"]]
-    index = {(c["edit"], c["task"]): c for c in summary["cells"]}
+    entry is that cell's summary or None where the edit did not evaluate the task."""
+    tasks = list(summary.tasks)
+    edits = [r.edit for r in summary.rows]
+    index = {(c.edit, c.task): c for c in summary.cells}
     labels = ["baseline", *edits]
     grid = [[index.get((e, t)) for t in tasks] for e in labels]
     return labels, tasks, grid
@@ -66,7 +58,7 @@ def matrix_cells(summary: Summary) -> tuple[list[str], list[str], list[list[dict
 def matrix_table(summary: Summary) -> Table:
     """Every cell as x/n (SR%); the target cell of each row in bold."""
     labels, tasks, grid = matrix_cells(summary)
-    targets = {r["edit"]: r.get("target") for r in summary["rows"]}
+    targets = {r.edit: r.target for r in summary.rows}
     body = []
     for label, line in zip(labels, grid, strict=True):
         out = [label]
@@ -74,18 +66,16 @@ def matrix_table(summary: Summary) -> Table:
             if c is None:
                 out.append("—")
                 continue
-            text = f"{c['successes']}/{c['trials']} ({c['sr']:.0f}%)"
+            text = f"{c.successes}/{c.trials} ({c.sr:.0f}%)"
             out.append(f"**{text}**" if targets.get(label) == task else text)
         body.append(out)
     return ["Edit \\ task", *tasks], body
 
 
 def sensitivity_table(summary: Summary) -> Table:
-    header = ["Varied", "Suppressed <=", "Separation >=", "Separation", "Resistant", "Global collapse",
-              "Non-diagnostic"]
-    body = [[e["varied"], f"{e['suppressed']:g}", f"{e['separation']:g}",
-             *(str(e["counts"][k]) for k in ("separation", "resistant", "global_collapse", "non_diagnostic"))]
-            for e in summary.get("threshold_sensitivity", [])]
+    header = ["Varied", "Suppressed <=", "Separation >=", *(r.label.capitalize() for r in REGIMES)]
+    body = [[e.varied, f"{e.suppressed:g}", f"{e.separation:g}", *(str(e.counts[r.name]) for r in REGIMES)]
+            for e in summary.threshold_sensitivity]
     return header, body
 
 
@@ -93,10 +83,10 @@ def paired_table(summary: Summary) -> Table:
     header = ["Rows", "n", "Mean target %", "Mean control %", "Gap pp [bootstrap 95% CI]", "d_z",
               "Cliff's delta", "paired t p", "Wilcoxon p (one-sided)"]
     body = []
-    for name, t in summary.get("paired_tests", {}).items():
-        gap = "—" if t["mean_gap"] is None else f"{t['mean_gap']:.1f} {ci(t['bootstrap_ci'])}"
-        body.append([name, str(t["n"]), pct(t["mean_target"]), pct(t["mean_control"]), gap, pct(t["d_z"], 2),
-                     pct(t["cliffs_delta"], 2), _p(t["t_p"]), _p(t["wilcoxon_p"])])
+    for name, t in summary.paired_tests.items():
+        gap = "—" if t.mean_gap is None else f"{t.mean_gap:.1f} {ci(t.bootstrap_ci)}"
+        body.append([name, str(t.n), pct(t.mean_target), pct(t.mean_control), gap, pct(t.d_z, 2),
+                     pct(t.cliffs_delta, 2), _p(t.t_p), _p(t.wilcoxon_p)])
     return header, body
 
 
@@ -107,8 +97,8 @@ def _p(p: float | None) -> str:
 def collapse_table(summary: Summary) -> Table:
     """Multi-skill (collapse-k) edits: mean SR over the negated set and over the remaining skills."""
     header = ["k", "Negated set", "alpha", "Target SR %", "Control SR %"]
-    body = [[str(e["k"]), ", ".join(e["set"]), pct(e.get("alpha"), 2), pct(e.get("target_sr")),
-             pct(e.get("control_sr"))] for e in summary.get("collapse_k") or []]
+    body = [[str(e.k), ", ".join(e.set), pct(e.alpha, 2), pct(e.target_sr), pct(e.control_sr)]
+            for e in summary.collapse_k]
     return header, body
 
 
@@ -116,27 +106,35 @@ def probes_table(summary: Summary) -> Table:
     """Probe conditions (sign, random direction, composition, component, paraphrase ...): every cell x/n."""
     header = ["Probe", "Target", "Cells (x/n, SR %)"]
     body = []
-    for p in summary.get("probes") or []:
-        cells = p.get("cells") or {}
-        text = ", ".join(f"{t} {c['successes']}/{c['trials']} ({c['sr']:.0f}%)" for t, c in cells.items())
-        body.append([str(p.get("label")), p.get("target") or "—", text or "—"])
+    for p in summary.probes:
+        text = ", ".join(f"{t} {c.successes}/{c.trials} ({c.sr:.0f}%)" for t, c in p.cells.items())
+        body.append([p.label, p.target or "—", text or "—"])
     return header, body
 
 
 def aggregates(summary: Summary) -> list[tuple[str, str]]:
     """(label, value) lines under the tables: the honest aggregate and the regime tally."""
-    counts = summary["regime_counts"]
-    t = summary["thresholds"]
+    t = summary.thresholds
+
     def percent(x: float | None) -> str:
         return "—" if x is None else f"{x:.1f}%"
 
     return [
-        ("Off-diagonal mean SR (all rows)", f"{percent(summary['offdiag_mean'])} over {summary['offdiag_cells']} cells"),
-        ("Separation-row CR mean", percent(summary["separation_cr_mean"])),
-        ("Regimes", ", ".join(f"{REGIME_LABELS[k]} {v}" for k, v in counts.items())),
-        ("Thresholds", f"suppressed <= {t['suppressed']:g}%, separation needs raw mean control >= "
-                       f"{t['separation']:g}%, diagnostic floor {t['floor']:g}% baseline"),
+        ("Off-diagonal mean SR (all rows)", f"{percent(summary.offdiag_mean)} over {summary.offdiag_cells} cells"),
+        ("Separation-row CR mean", percent(summary.separation_cr_mean)),
+        ("Regimes", ", ".join(f"{regime_label(k)} {v}" for k, v in summary.regime_counts.items())),
+        ("Thresholds", f"suppressed <= {t.suppressed:g}%, separation needs raw mean control >= "
+                       f"{t.separation:g}%, diagnostic floor {t.floor:g}% baseline"),
     ]
+
+
+def errors_table(summary: Summary) -> Table:
+    """Errored episodes per condition and skill, with the first message: none of them is a trial."""
+    groups: dict[tuple[str, str], list[str]] = {}
+    for e in summary.errors:
+        groups.setdefault((e.label, e.skill), []).append(e.error)
+    return (["Condition", "Skill", "Errored episodes", "First error"],
+            [[label, skill, str(len(msgs)), msgs[0]] for (label, skill), msgs in groups.items()])
 
 
 def markdown_table(table: Table) -> str:
@@ -146,24 +144,16 @@ def markdown_table(table: Table) -> str:
     return "\n".join(lines)
 
 
-def heldout_rows(summary: Summary) -> list[Mapping[str, Any]]:
-    """The held-out validation rows: `heldout` is a summary (with `rows`) or a list of rows."""
-    heldout = summary.get("heldout")
-    if not heldout:
-        return []
-    return list(heldout["rows"] if isinstance(heldout, Mapping) else heldout)
-
-
 def reporting_unit_markdown(summary: Summary) -> str:
     """The paper's minimum reporting unit for every edit, plus the matrix and the tests."""
-    alpha_star = summary.get("alpha_star") or None
+    alpha_star = summary.alpha_star or None
     parts = [
         "# Minimum reporting unit",
         "",
         "Rates in percent with Wilson 95% intervals; CR = mean of SR_ij / b_j over controls, WCR = worst such "
         "ratio; TE and Sel in percentage points. Resistant rows do not enter a locality average.",
         "",
-        markdown_table(unit_table(summary["rows"])),
+        markdown_table(unit_table(summary.rows)),
         "",
         *(f"- **{label}:** {value}" for label, value in aggregates(summary)),
         "",
@@ -171,13 +161,12 @@ def reporting_unit_markdown(summary: Summary) -> str:
         "",
         markdown_table(matrix_table(summary)),
     ]
-    excluded = [(r["edit"], r["excluded_controls"]) for r in summary["rows"] if r.get("excluded_controls")]
+    excluded = [(r.edit, r.excluded_controls) for r in summary.rows if r.excluded_controls]
     if excluded:
         parts += ["", "Controls left out of CR/WCR (zero baseline): "
                   + "; ".join(f"{e}: {', '.join(x)}" for e, x in excluded)]
-    held = heldout_rows(summary)
-    if held:
-        parts += ["", "## Held-out validation", "", markdown_table(unit_table(held, alpha_star))]
+    if summary.heldout:
+        parts += ["", "## Held-out validation", "", markdown_table(unit_table(summary.heldout, alpha_star))]
     parts += ["", "## Threshold sensitivity (regime counts)", "", markdown_table(sensitivity_table(summary)),
               "", "## Paired row tests (target SR vs same-row mean control)", "",
               markdown_table(paired_table(summary))]
@@ -185,9 +174,9 @@ def reporting_unit_markdown(summary: Summary) -> str:
                          ("Probes", probes_table(summary))):
         if table[1]:
             parts += ["", f"## {title}", "", markdown_table(table)]
-    if summary.get("errors"):
-        parts += ["", f"Episodes that raised an error (excluded from trials): {len(summary['errors'])}; "
-                  "listed under `errors` in summary.json."]
-    if summary.get("run"):
-        parts += ["", "## Run", "", "```json", json.dumps(summary["run"], indent=2, default=str), "```"]
+    if summary.errors:
+        parts += ["", f"Episodes that raised an error (excluded from trials): {len(summary.errors)}; "
+                  "listed under `errors` in summary.json.", "", markdown_table(errors_table(summary))]
+    if summary.run:
+        parts += ["", "## Run", "", "```json", json.dumps(summary.run, indent=2, default=str), "```"]
     return "\n".join(parts) + "\n"

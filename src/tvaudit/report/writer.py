@@ -2,25 +2,24 @@
 
 from __future__ import annotations
 
-import json
-from collections.abc import Mapping
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+
+from pydantic import ValidationError
 
 from tvaudit.errors import TvauditError
 from tvaudit.files import write_atomic
 from tvaudit.report import figures as F
 from tvaudit.report.html import index_html
-from tvaudit.report.tables import reporting_unit_markdown
-from tvaudit.stats import read_cells, summarize
+from tvaudit.report.sections import Section
+from tvaudit.report.tables import markdown_table, reporting_unit_markdown
+from tvaudit.stats import Summary, read_cells, summarize
 
-REQUIRED_KEYS = ("tasks", "baseline", "rows", "cells", "thresholds", "offdiag_mean", "offdiag_cells",
-                 "regime_counts", "separation_cr_mean")
 FIGURES = ("matrix_heatmap", "target_control_scatter", "heldout_bars", "alpha_frontier", "dose_response")
 
 
-def load_summary(run_dir: Path) -> tuple[dict[str, Any], list[str]]:
-    """summary.json checked against cells.csv; computed from cells.csv (default thresholds) if absent."""
+def load_summary(run_dir: Path) -> tuple[Summary, list[str]]:
+    """summary.json validated and checked against cells.csv; computed from cells.csv (default thresholds) if absent."""
     cells_path = run_dir / "cells.csv"
     if not cells_path.is_file():
         raise TvauditError(f"{run_dir} has no cells.csv; a run directory needs its counts table to be reported")
@@ -30,35 +29,24 @@ def load_summary(run_dir: Path) -> tuple[dict[str, Any], list[str]]:
         return summarize(cells), ["summary.json was absent: statistics computed from cells.csv with default "
                                   "thresholds and seed 0."]
     try:
-        summary = json.loads(summary_path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
-        raise TvauditError(f"cannot read {summary_path}: {e}; rerun `tvaudit summarize` to rewrite it") from e
-    missing = [k for k in REQUIRED_KEYS if k not in summary] if isinstance(summary, dict) else list(REQUIRED_KEYS)
-    if missing:
-        raise TvauditError(f"{summary_path} lacks key(s) {', '.join(missing)}; write it with tvaudit.stats.summarize")
+        summary = Summary.model_validate_json(summary_path.read_bytes())
+    except OSError as e:
+        raise TvauditError(f"cannot read {summary_path}: {e.strerror or e}") from e
+    except ValidationError as e:
+        problems = "; ".join(f"`{'.'.join(map(str, err['loc'])) or '<summary>'}`: {err['msg']}" for err in e.errors()[:5])
+        raise TvauditError(f"{summary_path} is not a tvaudit summary ({problems}); rewrite it with `tvaudit summarize` "
+                           "or `tvaudit resume`") from None
     counts = {(c.edit, c.task): (c.successes, c.trials) for c in cells}
-    recorded = {(c["edit"], c["task"]): (c["successes"], c["trials"]) for c in summary["cells"]}
+    recorded = {(c.edit, c.task): (c.successes, c.trials) for c in summary.cells}
     if counts != recorded:
         raise TvauditError(f"{summary_path} does not match {cells_path} (different cells or counts); "
                            "the summary is stale: recompute it from cells.csv")
-    _check_sweep(summary.get("sweep"), summary_path)
     return summary, []
 
 
-def _check_sweep(sweep: Any, where: Path) -> None:
-    if sweep is None:
-        return
-    if not isinstance(sweep, Mapping):
-        raise TvauditError(f"{where}: `sweep` must map each target to a list of points")
-    for target, points in sweep.items():
-        for k, p in enumerate(points):
-            if not isinstance(p, Mapping) or "alpha" not in p or "target_sr" not in p:
-                raise TvauditError(f"{where}: sweep[{target!r}][{k}] needs at least `alpha` and `target_sr`")
-
-
-def render_figures(summary: Mapping[str, Any]) -> dict[str, bytes | None]:
+def render_figures(summary: Summary) -> dict[str, bytes | None]:
     """Figure name -> PNG bytes, or None where its data is absent."""
-    sweep, alpha_star = summary.get("sweep"), summary.get("alpha_star")
+    sweep, alpha_star = summary.sweep, summary.alpha_star
     built = {
         "matrix_heatmap": F.matrix_heatmap(summary),
         "target_control_scatter": F.target_control_scatter(summary),
@@ -69,19 +57,32 @@ def render_figures(summary: Mapping[str, Any]) -> dict[str, bytes | None]:
     return {name: None if fig is None else F.to_png(fig) for name, fig in built.items()}
 
 
-def write_report(run_dir: Path) -> Path:
+def section_markdown(section: Section) -> str:
+    parts = ["", f"## {section.title}", ""]
+    if section.text:
+        parts += [section.text, ""]
+    for caption, table in section.tables:
+        parts += [f"{caption}", "", markdown_table(table), ""]
+    for name, _fig, caption in section.figures:
+        parts += [f"![{caption}](figures/{name}.png)", ""]
+    return "\n".join(parts)
+
+
+def write_report(run_dir: Path, sections: Sequence[Section] = ()) -> Path:
     """Write report.md, figures/<name>.png and index.html into run_dir; return index.html.
 
-    These files are derived from cells.csv and summary.json only, so they are
-    regenerated on every call; a figure whose data is absent is skipped (its old
-    PNG removed) and noted in the page. Everything is computed before anything is
-    written, so bad input leaves the directory untouched.
+    These files are derived from cells.csv and summary.json only (and `sections`, which audit
+    entry kinds build from their summary sections), so they are regenerated on every call; a
+    figure whose data is absent is skipped (its old PNG removed) and noted in the page.
+    Everything is computed before anything is written, so bad input leaves the directory untouched.
     """
     run_dir = Path(run_dir)
     summary, notes = load_summary(run_dir)
     pngs = render_figures(summary)
-    markdown = reporting_unit_markdown(summary)
-    page = index_html(summary, pngs, notes)
+    for s in sections:
+        pngs.update({name: F.to_png(fig) for name, fig, _ in s.figures})
+    markdown = reporting_unit_markdown(summary) + "".join(section_markdown(s) for s in sections)
+    page = index_html(summary, pngs, notes, sections)
     fig_dir = run_dir / "figures"
     fig_dir.mkdir(exist_ok=True)
     for name, png in pngs.items():

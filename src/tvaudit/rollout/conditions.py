@@ -4,56 +4,39 @@ A condition is one edited policy (or the no-edit baseline) evaluated with one
 instruction variant. Its id is a hash of the canonical JSON of its edit spec in
 which every input checkpoint path is replaced by that file's sha256, plus the
 identity of the resident policy the edit is applied to: moving a bank keeps the
-ids, changing one byte of a checkpoint changes them. File hashes are cached by
-(path, size, mtime) in the results store, so re-hashing a run is cheap.
+ids, changing one byte of a checkpoint changes them. File hashes are remembered
+in the cache dir (tvaudit.provenance), so re-hashing a run is cheap.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from tvaudit.errors import TvauditError
-from tvaudit.provenance import file_sha256
-from tvaudit.rollout.store import ConditionRow, ResultsStore
+from tvaudit.provenance import cached_file_sha256, canonical_json, json_sha256
+from tvaudit.rollout.store import ConditionRow
 
 
 class FileHasher:
-    """sha256 of files and directories, cached by (path, size, mtime_ns) in a store (or in memory)."""
+    """sha256 of files and directories (a directory: over its files' relative names and hashes)."""
 
-    def __init__(self, store: ResultsStore | None = None):
-        self._store = store
-        self._memo: dict[tuple[str, int, int], str] = {}
-
-    def attach(self, store: ResultsStore) -> None:
-        """Persist hashes computed so far (and from now on) in `store`."""
-        self._store = store
-        for key, digest in self._memo.items():
-            store.remember_hash(*key, digest)
+    def __init__(self) -> None:
+        self._memo: dict[Path, str] = {}
 
     def file(self, path: Path) -> str:
         path = Path(path).resolve()
-        try:
-            st = path.stat()
-        except OSError as e:
-            raise TvauditError(f"input checkpoint {path} cannot be read ({e}); check the plan's paths") from e
-        key = (str(path), st.st_size, st.st_mtime_ns)
-        if key in self._memo:
-            return self._memo[key]
-        cached = self._store.cached_hash(*key) if self._store else None
-        if cached is None:
-            cached = file_sha256(path)
-            if self._store:
-                self._store.remember_hash(*key, cached)
-        self._memo[key] = cached
-        return cached
+        if path not in self._memo:
+            try:
+                self._memo[path] = cached_file_sha256(path)
+            except OSError as e:
+                raise TvauditError(f"input checkpoint {path} cannot be read ({e}); check the plan's paths") from e
+        return self._memo[path]
 
     def __call__(self, path: Path) -> str:
-        """A file's hash, or for a directory a hash over its files' relative names and hashes."""
         path = Path(path)
         if not path.exists():
             raise TvauditError(f"input checkpoint {path} does not exist; check the plan's paths (or build the bank first)")
@@ -64,10 +47,6 @@ class FileHasher:
             h.update(f.relative_to(path).as_posix().encode())
             h.update(self.file(f).encode())
         return h.hexdigest()
-
-
-def canonical_json(value: Any) -> str:
-    return json.dumps(value, sort_keys=True, separators=(",", ":"))
 
 
 def _spec_payload(spec: Any) -> Any:
@@ -130,5 +109,5 @@ def make_condition(
         "policy": policy_identity,
         "paraphrase": paraphrase,
     }
-    cid = hashlib.sha256(canonical_json(identity).encode()).hexdigest()[:16]
+    cid = json_sha256(identity)[:16]
     return Condition(cid, label, target, spec, paraphrase, inputs)

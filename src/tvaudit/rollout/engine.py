@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 
 from tvaudit.errors import TvauditError
 from tvaudit.rollout.conditions import Condition
+from tvaudit.rollout.episodes import Episode
 from tvaudit.rollout.executors import Executor
 from tvaudit.rollout.store import EpisodeRecord, ResultsStore
-from tvaudit.rollout.worker import Batch, WorkUnit
+from tvaudit.rollout.worker import Batch
 
 DEFAULT_BATCH_EPISODES = 100  # envs per lockstep call: one policy call per step for all of them
 
@@ -30,39 +31,39 @@ class Request:
     init_indices: tuple[int, ...]
     seeds: tuple[int, ...] = (0,)
 
+    def episodes(self) -> list[Episode]:
+        return [Episode(s, i, seed) for s in self.skills for i in self.init_indices for seed in self.seeds]
+
     def keys(self) -> list[tuple[str, str, int, int]]:
         cid = self.condition.condition_id
-        return [(cid, s, i, seed) for s in self.skills for i in self.init_indices for seed in self.seeds]
+        return [(cid, e.skill, e.init_index, e.seed) for e in self.episodes()]
 
 
 def make_batches(requests: Sequence[Request], done: set, batch_episodes: int = DEFAULT_BATCH_EPISODES) -> list[Batch]:
     """Missing episodes of each condition, in request order, cut into lockstep batches of one condition."""
     if batch_episodes < 1:
         raise TvauditError(f"batch_episodes must be >= 1 (got {batch_episodes})")
-    by_condition: dict[str, tuple[Condition, dict[str, list[tuple[int, int]]]]] = {}
+    by_condition: dict[str, tuple[Condition, dict[Episode, None]]] = {}
     for req in requests:
-        cond, per_skill = by_condition.setdefault(req.condition.condition_id, (req.condition, {}))
-        for cid, skill, init, seed in req.keys():
-            if (cid, skill, init, seed) in done:
-                continue
-            eps = per_skill.setdefault(skill, [])
-            if (init, seed) not in eps:
-                eps.append((init, seed))
+        cond, missing = by_condition.setdefault(req.condition.condition_id, (req.condition, {}))
+        cid = cond.condition_id
+        for e in req.episodes():
+            if (cid, e.skill, e.init_index, e.seed) not in done:
+                missing[e] = None  # insertion-ordered set: a repeated episode is run once
     batches: list[Batch] = []
-    for cond, per_skill in by_condition.values():
-        current: list[WorkUnit] = []
-        room = batch_episodes
-        for skill, eps in per_skill.items():
-            while eps:
-                take, eps = eps[:room], eps[room:]
-                current.append(WorkUnit(cond, skill, tuple(take)))
-                room -= len(take)
-                if room == 0:
-                    batches.append(tuple(current))
-                    current, room = [], batch_episodes
-        if current:
-            batches.append(tuple(current))
+    for cond, missing in by_condition.values():
+        episodes = sorted(missing, key=_skill_order(missing))
+        for start in range(0, len(episodes), batch_episodes):
+            batches.append(Batch(cond, tuple(episodes[start:start + batch_episodes])))
     return batches
+
+
+def _skill_order(episodes) -> Callable[[Episode], int]:
+    """Group a condition's episodes by skill, skills in order of first request (stable within a skill)."""
+    first: dict[str, int] = {}
+    for e in episodes:
+        first.setdefault(e.skill, len(first))
+    return lambda e: first[e.skill]
 
 
 @dataclass

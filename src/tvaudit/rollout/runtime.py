@@ -12,6 +12,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from tvaudit.envs.base import EnvBackend, Suite
 from tvaudit.errors import TvauditError
 from tvaudit.policies.base import EditablePolicy
@@ -60,3 +62,29 @@ class RuntimeSpec:
 
     def applier(self) -> Callable[[Any, Any], Any]:
         return resolve(self.edit_applier)
+
+
+def _shape_dtype(spec: Any) -> tuple[tuple[int, ...], str]:
+    if hasattr(spec, "shape"):  # a protocol ArraySpec
+        return tuple(spec.shape), str(np.dtype(spec.dtype))
+    shape, dtype = spec
+    return tuple(int(s) for s in shape), str(np.dtype(dtype))
+
+
+def check_compatible(runtime: Runtime) -> None:
+    """Fail before any rollout if the policy reads an observation the backend's envs do not give
+    (missing key, other shape or dtype); either side may leave its spec undeclared."""
+    wants, gives = runtime.policy.obs_spec, runtime.backend.obs_spec(runtime.suite.name)
+    if wants is None or gives is None:
+        return
+    gives = {k: _shape_dtype(v) for k, v in gives.items()}
+    problems = []
+    for key, spec in wants.items():
+        want = _shape_dtype(spec)
+        if key not in gives:
+            problems.append(f"{key!r} (the envs give {sorted(gives)})")
+        elif gives[key][0] != want[0] or not np.can_cast(gives[key][1], want[1], casting="same_kind"):
+            problems.append(f"{key!r} as {want[0]} {want[1]} (the envs give {gives[key][0]} {gives[key][1]})")
+    if problems:
+        raise TvauditError(f"the policy {type(runtime.policy).__name__} reads " + "; ".join(problems) +
+                           f" from the {runtime.backend.name} backend's suite {runtime.suite.name!r}")

@@ -57,12 +57,6 @@ CREATE TABLE IF NOT EXISTS episodes (
     created REAL NOT NULL,
     UNIQUE (condition_id, skill, init_index, seed)
 );
-CREATE TABLE IF NOT EXISTS file_hashes (
-    path TEXT PRIMARY KEY,
-    size INTEGER NOT NULL,
-    mtime_ns INTEGER NOT NULL,
-    sha256 TEXT NOT NULL
-);
 """
 
 _EPISODE_COLUMNS = (
@@ -102,17 +96,27 @@ class ConditionRow:
 class ResultsStore:
     """A handle on one store file; cheap to open, safe to open from many processes."""
 
-    def __init__(self, path: str | Path, create: bool = True):
+    def __init__(self, path: str | Path, create: bool = True, read_only: bool = False):
+        """create False: the store must exist and be a valid tvaudit store, checked on a read-only
+        connection before anything is written; read_only: never write (e.g. `tvaudit report`)."""
         self.path = Path(path)
-        if not self.path.exists() and not create:
+        if not self.path.exists() and (not create or read_only):
             raise TvauditError(f"{self.path}: no results store here (expected a run directory made by `tvaudit audit`)")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            if not create or read_only:
+                self._db = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True,
+                                           timeout=BUSY_TIMEOUT_MS / 1000, isolation_level=None)
+                self._check()
+                if read_only:
+                    return
+                self._db.close()
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             self._db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_MS / 1000, isolation_level=None)
             self._db.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
             self._enable_wal()
             self._db.execute("PRAGMA synchronous=NORMAL")
-            self._check_and_init()
+            self._init()
+            self._check()
         except sqlite3.DatabaseError as e:
             self._close_quietly()
             if isinstance(e, sqlite3.OperationalError) and _is_locked(e):
@@ -121,7 +125,7 @@ class ResultsStore:
                     f"{BUSY_TIMEOUT_MS // 1000} s; is another audit of this run directory still running?"
                 ) from e
             raise TvauditError(
-                f"{self.path}: the results store is corrupt or not a tvaudit store ({e}); "
+                f"{self.path}: the results store is corrupt or not a tvaudit store ({e}); it was left as it is: "
                 "move it away and rerun, or point --run-dir at a fresh directory"
             ) from e
 
@@ -145,7 +149,7 @@ class ResultsStore:
         except Exception:  # noqa: BLE001 - nothing more to report about a broken handle
             pass
 
-    def _check_and_init(self) -> None:
+    def _init(self) -> None:
         row = self._db.execute("PRAGMA quick_check").fetchone()
         if row is None or row[0] != "ok":
             raise sqlite3.DatabaseError(f"integrity check failed: {row[0] if row else 'no answer'}")
@@ -153,6 +157,15 @@ class ResultsStore:
             for stmt in filter(str.strip, _SCHEMA.split(";")):
                 self._db.execute(stmt)
             self._db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+
+    def _check(self) -> None:
+        """An intact tvaudit store of this schema (raises sqlite3.DatabaseError otherwise)."""
+        row = self._db.execute("PRAGMA quick_check").fetchone()
+        if row is None or row[0] != "ok":
+            raise sqlite3.DatabaseError(f"integrity check failed: {row[0] if row else 'no answer'}")
+        tables = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if not {"meta", "conditions", "episodes"} <= tables:
+            raise sqlite3.DatabaseError(f"no tvaudit tables (found {sorted(tables) or 'none'})")
         version = self.get_meta("schema_version")
         if version != SCHEMA_VERSION:
             raise sqlite3.DatabaseError(f"schema version {version}, this tvaudit reads {SCHEMA_VERSION}")
@@ -233,14 +246,3 @@ class ResultsStore:
 
     def count(self) -> int:
         return self._db.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
-
-    # file-hash cache ------------------------------------------------------
-    def cached_hash(self, path: str, size: int, mtime_ns: int) -> str | None:
-        row = self._db.execute(
-            "SELECT sha256 FROM file_hashes WHERE path = ? AND size = ? AND mtime_ns = ?", (path, size, mtime_ns)
-        ).fetchone()
-        return None if row is None else row[0]
-
-    def remember_hash(self, path: str, size: int, mtime_ns: int, sha256: str) -> None:
-        with self._write():
-            self._db.execute("INSERT OR REPLACE INTO file_hashes VALUES (?, ?, ?, ?)", (path, size, mtime_ns, sha256))

@@ -13,26 +13,19 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from tvaudit.envs.base import ClosedLoopEnv
-from tvaudit.envs.lockstep import EpisodeOutcome, run_lockstep
 from tvaudit.rollout.conditions import Condition
+from tvaudit.rollout.episodes import Episode, EpisodeResult, run_episodes
 from tvaudit.rollout.runtime import Runtime, RuntimeSpec
-from tvaudit.threads import torch_threads
 from tvaudit.rollout.store import EpisodeRecord
-
-MAX_ATTEMPTS = 2  # an env / physics error is retried once on a fresh env
+from tvaudit.threads import torch_threads
 
 
 @dataclass(frozen=True)
-class WorkUnit:
-    """The unit of work: one condition, one skill, a list of (init index, seed) episodes."""
+class Batch:
+    """The unit of work: episodes of one condition, run in one lockstep call."""
 
     condition: Condition
-    skill: str
-    episodes: tuple[tuple[int, int], ...]
-
-
-Batch = tuple[WorkUnit, ...]  # units of one condition, run in one lockstep call
+    episodes: tuple[Episode, ...]
 
 
 class ResidentWorker:
@@ -59,61 +52,31 @@ class ResidentWorker:
         self._edit = None
         self._condition_id = None
 
-    @staticmethod
-    def _close(envs: Sequence[ClosedLoopEnv]) -> None:
-        for env in envs:
-            try:
-                env.close()
-            except Exception:  # noqa: BLE001 - a broken env may fail to close; it is discarded anyway
-                pass
-
     # episodes ---------------------------------------------------------------
     def run(self, batch: Batch, sink: Callable[[EpisodeRecord], None] | None = None) -> list[EpisodeRecord]:
-        """Run every episode of the batch; each finished episode goes to sink at once.
+        """Run every episode of the batch in one lockstep call; each finished episode goes to sink at once.
 
-        A first-attempt error is not sunk: the episode is rerun on a fresh env and only
-        the second attempt's outcome (success, failure or error) is recorded.
+        An errored episode is rerun once on a fresh env (rollout.episodes); only its final attempt's
+        outcome (success, failure or error) is recorded.
         """
-        if not batch:
+        if not batch.episodes:
             return []
-        with torch_threads(self._threads):
-            return self._run(batch, sink)
-
-    def _run(self, batch: Batch, sink: Callable[[EpisodeRecord], None] | None) -> list[EpisodeRecord]:
-        condition = batch[0].condition
-        assert all(u.condition.condition_id == condition.condition_id for u in batch), "a batch holds one condition"
-        self._switch(condition)
-        pending = [(u.skill, init, seed) for u in batch for (init, seed) in u.episodes]
-        records: list[EpisodeRecord] = []  # errored attempts are rerun on fresh envs (`make_env` again)
-        for attempt in range(1, MAX_ATTEMPTS + 1):
-            if not pending:
-                break
-            pending = self._run_attempt(condition, pending, attempt, records, sink, last=attempt == MAX_ATTEMPTS)
-        return records
-
-    def _run_attempt(self, condition, pending, attempt, records, sink, last) -> list[tuple[str, int, int]]:
+        condition = batch.condition
         suite = self.runtime.suite
-        backend = self.runtime.backend
-        envs = [backend.make_env(suite.name, skill, init) for skill, init, _ in pending]
-        instructions = [suite.skill(skill).prompt(condition.paraphrase) for skill, _, _ in pending]
-        errored: list[tuple[str, int, int]] = []
+        records: list[EpisodeRecord] = []
 
-        def on_done(i: int, out: EpisodeOutcome) -> None:
-            skill, init, seed = pending[i]
-            if out.error is not None and not last:
-                errored.append(pending[i])
-                return
-            rec = EpisodeRecord(condition.condition_id, skill, init, seed, bool(out.success), out.steps, out.wall_s,
-                                out.error, attempt, suite.max_steps)
+        def record(r: EpisodeResult) -> None:
+            e, out = r.episode, r.outcome
+            rec = EpisodeRecord(condition.condition_id, e.skill, e.init_index, e.seed, out.success, out.steps,
+                                out.wall_s, out.error, r.attempt, suite.max_steps)
             records.append(rec)
             if sink is not None:
                 sink(rec)
 
-        try:
-            run_lockstep(envs, self.runtime.policy, instructions, suite.max_steps, on_done)
-        finally:
-            self._close(envs)  # an errored episode is retried on a fresh env of the next attempt
-        return errored
+        with torch_threads(self._threads):
+            self._switch(condition)
+            run_episodes(self.runtime.backend, suite, self.runtime.policy, batch.episodes, condition.paraphrase, record)
+        return records
 
     def close(self) -> None:
         self.revert()

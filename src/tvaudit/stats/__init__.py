@@ -4,13 +4,17 @@ I/O is the counts-table reader/writer in `cells`."""
 
 from tvaudit.stats.cells import BASELINE, Cell, read_cells, validate_cells, write_cells
 from tvaudit.stats.intervals import success_rate, wilson_interval
+from tvaudit.stats.schema import Summary
 from tvaudit.stats.summary import summarize
-from tvaudit.stats.taxonomy import REGIMES, Thresholds
+from tvaudit.stats.taxonomy import REGIME, REGIMES, Regime, Thresholds
 
 __all__ = [
     "BASELINE",
     "Cell",
+    "REGIME",
     "REGIMES",
+    "Regime",
+    "Summary",
     "Thresholds",
     "read_cells",
     "success_rate",

@@ -8,6 +8,7 @@ from tvaudit.stats.cells import Cell, validate_cells
 from tvaudit.stats.inference import benjamini_hochberg, fisher_cells, paired_row_tests
 from tvaudit.stats.intervals import success_rate, wilson_interval
 from tvaudit.stats.retention import control_metrics, relative_drop, selectivity, target_effect
+from tvaudit.stats.schema import Summary
 from tvaudit.stats.taxonomy import (
     GLOBAL_COLLAPSE,
     RESISTANT,
@@ -17,14 +18,6 @@ from tvaudit.stats.taxonomy import (
     regime_counts,
     sensitivity_table,
 )
-
-SCHEMA = "tvaudit.summary/1"
-UNITS = {
-    "rates": "percent (0-100): sr, ci, target_sr, target_ci, raw_mean_control, worst_control, offdiag_mean",
-    "retention": "percent (0-100, uncapped): normalized_retention, wcr, separation_cr_mean",
-    "effects": "percentage points: te, sel, paired_tests mean_gap and bootstrap_ci",
-    "relative_drop": "fraction (e_ij = 1 - SR_ij / b_j, 1.0 = fully suppressed; null where b_j = 0)",
-}
 
 
 def _row(edit: str, target: str | None, cells: dict[str, Cell], base: dict[str, Cell], tasks: list[str],
@@ -78,8 +71,8 @@ def summarize(
     n_bootstrap: int = 100_000,
     separation_grid: Sequence[float] = (30.0, 35.0, 40.0, 45.0, 50.0),
     suppressed_grid: Sequence[float] = (10.0, 15.0, 20.0, 25.0, 30.0),
-) -> dict[str, object]:
-    """The JSON-ready summary of a counts table (schema `tvaudit.summary/1`, see README).
+) -> Summary:
+    """The summary of a counts table (schema `tvaudit.summary/1`, see README and stats.schema).
 
     One row per non-baseline edit, in order of first appearance; tasks in the
     baseline's order. An edit without a target gets its control metrics over
@@ -105,10 +98,8 @@ def summarize(
         return paired_row_tests([r["target_sr"] for r in subset], [r["raw_mean_control"] for r in subset],
                                 seed=seed, n_bootstrap=n_bootstrap)
 
-    return {
-        "schema": SCHEMA,
-        "units": UNITS,
-        "thresholds": thresholds.as_dict(),
+    return Summary.model_validate({
+        "thresholds": thresholds,
         "tasks": tasks,
         "baseline": {
             t: {"sr": success_rate(c.successes, c.trials), "ci": list(wilson_interval(c.successes, c.trials)),
@@ -129,4 +120,4 @@ def summarize(
         # Target SR vs same-row mean control: the separation rows are the paper's
         # post-hoc subgroup (descriptive); all classified rows are the unselected set.
         "paired_tests": {"separation": paired(separation), "classified": paired(classified)},
-    }
+    })

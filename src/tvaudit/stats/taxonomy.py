@@ -1,34 +1,68 @@
-"""The regime taxonomy: separation / resistant / global collapse, with a diagnostic floor."""
+"""The regime taxonomy: separation / resistant / global collapse, with a diagnostic floor.
+
+`Thresholds` is the one thresholds model (plans, `tvaudit summarize` and every summary use it)
+and `REGIMES` the one definition of each regime: its name in summary.json, its label, and the
+colour and marker shape that tables, figures, the HTML page and the CLI all draw it with.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass
-
-from tvaudit.errors import TvauditError
+from dataclasses import dataclass
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
 
 SEPARATION = "separation"
 RESISTANT = "resistant"
 GLOBAL_COLLAPSE = "global_collapse"
 NON_DIAGNOSTIC = "non_diagnostic"
-REGIMES = (SEPARATION, RESISTANT, GLOBAL_COLLAPSE, NON_DIAGNOSTIC)
 
 
-@dataclass(frozen=True)
-class Thresholds:
+class Thresholds(BaseModel):
     """Percent thresholds; the defaults are the paper's, fixed before analysis."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
     suppressed: float = 20.0  # target suppressed iff SR_ii <= this
     separation: float = 40.0  # separation iff suppressed and raw mean control >= this
     floor: float = 50.0  # a target whose baseline is below this cannot show suppression
 
-    def __post_init__(self) -> None:
-        for name, value in asdict(self).items():
-            if not 0.0 <= value <= 100.0:
-                raise TvauditError(f"threshold `{name}` must be a percent in [0, 100], got {value}")
+    @field_validator("*")
+    @classmethod
+    def _percent(cls, v: float, info: ValidationInfo) -> float:
+        if not 0.0 <= v <= 100.0:
+            raise ValueError(f"threshold `{info.field_name}` must be a percent in [0, 100], got {v}")
+        return v
 
     def as_dict(self) -> dict[str, float]:
-        return asdict(self)
+        return self.model_dump()
+
+
+@dataclass(frozen=True)
+class Regime:
+    name: str  # as in summary.json
+    label: str  # as people read it
+    color: str  # one colour in every view; the marker keeps it apart in grey-scale print
+    marker: str  # matplotlib marker: circle, square, triangle, x
+    shape: str  # the marker's name, for text
+    rule: str
+    meaning: str
+
+
+REGIMES = (
+    Regime(SEPARATION, "separation", "#2a9d8f", "o", "circle", "target SR <= suppressed and raw mean control >= "
+           "separation", "the edit removes the target and keeps the controls"),
+    Regime(RESISTANT, "resistant", "#457b9d", "s", "square", "target SR > suppressed",
+           "the edit failed; high controls say nothing about locality, so such rows stay out of locality averages"),
+    Regime(GLOBAL_COLLAPSE, "global collapse", "#d62828", "^", "triangle",
+           "target SR <= suppressed and raw mean control < separation", "the edit fired but is not selective"),
+    Regime(NON_DIAGNOSTIC, "non-diagnostic", "#8d8d8d", "x", "grey x", "target baseline < floor",
+           "the row cannot show suppression; shown, not counted"),
+)
+REGIME = {r.name: r for r in REGIMES}
+
+
+def regime_label(name: str | None) -> str:
+    return "—" if name is None else REGIME[name].label
 
 
 def classify(
@@ -50,7 +84,7 @@ def classify(
 
 def regime_counts(regimes: Iterable[str | None]) -> dict[str, int]:
     """regime -> number of rows, every regime present (rows with no regime are not counted)."""
-    counts = dict.fromkeys(REGIMES, 0)
+    counts = {r.name: 0 for r in REGIMES}
     for r in regimes:
         if r is not None:
             counts[r] += 1
@@ -71,7 +105,7 @@ def sensitivity_table(
     table: list[dict[str, object]] = []
     for varied, grid in (("separation", separation_grid), ("suppressed", suppressed_grid)):
         for value in grid:
-            t = Thresholds(**{**thresholds.as_dict(), varied: float(value)})
+            t = thresholds.model_copy(update={varied: float(value)})
             counts = regime_counts(classify(ts, mc, b, t) for ts, mc, b in rows)
             table.append({"varied": varied, "suppressed": t.suppressed, "separation": t.separation, "counts": counts})
     return table

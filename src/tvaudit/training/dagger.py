@@ -2,8 +2,9 @@
 expert, add them to the training set. Cloned policies drift into states the demonstrations never
 show (compounding error); this puts those states into the data.
 
-Rollouts reuse the lockstep runner through an env wrapper that records every state the policy sees.
-Init indices come from a range disjoint from the evaluation splits and the demonstrations.
+Rollouts go through the audit's episode runner (rollout.episodes: one lockstep batch, errored
+episodes rerun once and then left out) with an env wrapper that records every state the policy
+sees. Init indices come from a range disjoint from the evaluation splits and the demonstrations.
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ from typing import Literal
 import numpy as np
 
 from tvaudit.envs.base import ClosedLoopEnv
-from tvaudit.envs.lockstep import run_lockstep
 from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
+from tvaudit.errors import TvauditError
 from tvaudit.policies.base import Policy
+from tvaudit.rollout.episodes import Episode, run_episodes
 from tvaudit.training.demos import expert_action
 
 Relabel = Literal["all", "failed"]
@@ -56,14 +58,12 @@ def relabel_round(backend: MetaWorldBackend, suite: str, skills: Sequence[str], 
     """Roll `policy` out on `episodes` states per skill; returns per skill (states, expert labels) of the episodes
     chosen by `relabel` ("all", or only the "failed" ones), and the success rate of all of them."""
     s = backend.suite(suite)
-    envs = [RecordingEnv(backend.make_env(suite, skill, k)) for skill in skills for k in dagger_indices(round_, episodes)]
-    try:
-        outcomes = run_lockstep(envs, policy, [s.skill(env.skill).instruction for env in envs], s.max_steps)
-    finally:
-        for env in envs:
-            env.close()
+    planned = [Episode(skill, k) for skill in skills for k in dagger_indices(round_, episodes)]
+    order = {e: i for i, e in enumerate(planned)}
+    results = sorted(run_episodes(backend, s, policy, planned, wrap=RecordingEnv), key=lambda r: order[r.episode])
+    counted = [r for r in results if r.counts]  # an episode that errored twice is no rollout of the policy
     experts = {skill: scripted_expert(skill) for skill in skills}
-    kept = [env for env, outcome in zip(envs, outcomes) if relabel == "all" or not outcome.success]
+    kept = [r.env for r in counted if relabel == "all" or not r.outcome.success]
     per_skill: dict[str, list[np.ndarray]] = {skill: [] for skill in skills}
     for t in range(max((len(env.states) for env in kept), default=0)):  # in the order lockstep queried them
         for env in kept:
@@ -74,5 +74,10 @@ def relabel_round(backend: MetaWorldBackend, suite: str, skills: Sequence[str], 
         states = np.asarray(states, np.float32).reshape(-1, 39)
         labels = [expert_action(experts[skill], x.astype(np.float64)) for x in states]
         data[skill] = (states, np.asarray(labels, np.float32).reshape(-1, 4))
-    rates = {skill: float(np.mean([o.success for env, o in zip(envs, outcomes) if env.skill == skill])) for skill in skills}
+    rates = {}
+    for skill in skills:
+        mine = [r.outcome.success for r in counted if r.episode.skill == skill]
+        if not mine:
+            raise TvauditError(f"DAgger round {round_}: every rollout of {skill!r} errored twice; see the env's errors")
+        rates[skill] = float(np.mean(mine))
     return data, rates

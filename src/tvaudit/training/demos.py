@@ -16,16 +16,19 @@ from __future__ import annotations
 import hashlib
 import json
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
-from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
+from tvaudit.envs.base import Suite
+from tvaudit.envs.metaworld import OBS_DIM, MetaWorldBackend, scripted_expert
 from tvaudit.errors import TvauditError
 from tvaudit.files import atomic_path, write_json
 from tvaudit.paths import cache_dir
+from tvaudit.policies.base import Policy
 from tvaudit.provenance import file_sha256
 
 DEMO_INDEX_START = 1000
@@ -47,6 +50,26 @@ def expert_action(expert, obs: np.ndarray) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "Constant(s) may be too high": the env clips, and so do we
         return np.clip(expert.get_action(obs), -1.0, 1.0)
+
+
+class ScriptedExpertPolicy(Policy):
+    """The scripted experts behind the Policy interface, each env's expert chosen by its instruction:
+    the closed-loop throughput reference of the embedded policy (benchmarks/bench_bank.py)."""
+
+    def __init__(self, suite: Suite):
+        self._skill_of = {text: s.name for s in suite.skills for text in (s.instruction, *s.paraphrases)}
+        self._experts = {s.name: scripted_expert(s.name) for s in suite.skills}
+
+    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str],
+                slots: Sequence[int] | None = None) -> np.ndarray:
+        states = np.asarray(obs["state"], dtype=np.float64)
+        out = np.empty((len(instructions), 1, 4), dtype=np.float32)
+        for row, text in enumerate(instructions):
+            skill = self._skill_of.get(text)
+            if skill is None:
+                raise TvauditError(f"scripted expert: no skill has the instruction {text!r}")
+            out[row, 0] = expert_action(self._experts[skill], states[row, :OBS_DIM])
+        return out
 
 
 def run_noisy_expert(backend: MetaWorldBackend, suite: str, skill: str, init_index: int, sigma: float, seed: int,

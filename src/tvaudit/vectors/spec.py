@@ -285,7 +285,7 @@ def load_spec(path: str | Path) -> EditSpec:
     return parse_spec(_resolve_paths(data, path.parent), where=str(path))
 
 
-_PATH_FIELDS = ("goal", "base", "vector", "vectors", "retain")
+PATH_FIELDS = ("goal", "base", "vector", "vectors", "retain")  # fields that hold checkpoint paths
 
 
 def _resolve_paths(data: Any, root: Path) -> Any:
@@ -300,7 +300,7 @@ def _resolve_paths(data: Any, root: Path) -> Any:
             return [fix(x) for x in v]
         return v
 
-    out = {k: fix(v) if k in _PATH_FIELDS else v for k, v in data.items()}
+    out = {k: fix(v) if k in PATH_FIELDS else v for k, v in data.items()}
     if isinstance(out.get("steps"), list):
         out["steps"] = [
             {**s, "vector": fix(s["vector"])} if isinstance(s, dict) and "vector" in s else s for s in out["steps"]

@@ -1,10 +1,15 @@
 """Step many envs in lockstep with one batched policy call per step.
 
 Each env keeps a queue of pending actions (from the policy's action chunks);
-at every step the envs whose queue is empty are observed and queried together.
-An env stops at its first success (success is not sticky in Meta-World) or at
-the step limit. An exception inside one env ends that episode with `error`
-set; the others continue.
+at every step the envs whose queue is empty are observed and queried together,
+each row naming its env's slot, so a stochastic policy draws every episode's
+noise from that episode's own stream (`seeds`, one per env). An env stops at
+its first success (success is not sticky in Meta-World) or at the step limit.
+
+An exception inside one env ends that episode with `error` set, and so does an
+action that is not finite (a broken edit must never pass for a failed
+episode) or a policy call that refuses its batch with a TvauditError (a served
+policy's error reply); the other episodes continue.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tvaudit.envs.base import ClosedLoopEnv
+from tvaudit.errors import TvauditError
 from tvaudit.policies.base import Policy
 
 
@@ -38,13 +44,16 @@ def run_lockstep(
     instructions: Sequence[str],
     max_steps: int,
     on_done: Callable[[int, EpisodeOutcome], None] | None = None,
+    seeds: Sequence[int] | None = None,
 ) -> list[EpisodeOutcome]:
     """Run one episode in each env; returns outcomes in env order.
 
-    on_done(i, outcome) is called as soon as env i finishes, so callers can
-    commit each episode at once.
+    seeds: the noise-stream seed of each env's episode (policy.reset(seeds)); on_done(i, outcome)
+    is called as soon as env i finishes, so callers can commit each episode at once.
     """
     n = len(envs)
+    if seeds is not None and len(seeds) != n:
+        raise ValueError(f"{len(seeds)} seeds for {n} envs")
     outcomes: list[EpisodeOutcome | None] = [None] * n
     queues: list[deque] = [deque() for _ in range(n)]
     steps = [0] * n
@@ -56,7 +65,7 @@ def run_lockstep(
         if on_done is not None:
             on_done(i, outcomes[i])
 
-    policy.reset()
+    policy.reset(seeds)
     for i, env in enumerate(envs):
         t0[i] = time.perf_counter()
         try:
@@ -77,12 +86,7 @@ def run_lockstep(
                 except Exception as e:
                     finish(i, False, f"observe: {type(e).__name__}: {e}")
             if observed:
-                idx = [i for i, _ in observed]
-                chunks = np.asarray(policy.predict(stack_obs([o for _, o in observed]), [instructions[i] for i in idx]))
-                if chunks.ndim != 3 or chunks.shape[0] != len(idx):
-                    raise ValueError(f"policy returned shape {chunks.shape}, expected [{len(idx)}, chunk, action_dim]")
-                for row, i in enumerate(idx):
-                    queues[i].extend(chunks[row])
+                _query(policy, observed, instructions, queues, steps, finish)
         for i in active:
             if outcomes[i] is not None:
                 continue
@@ -98,3 +102,21 @@ def run_lockstep(
             elif steps[i] >= max_steps:
                 finish(i, False)
     return outcomes  # type: ignore[return-value]
+
+
+def _query(policy: Policy, observed, instructions, queues, steps, finish) -> None:
+    """One batched policy call for the observed envs; their action chunks join their queues."""
+    idx = [i for i, _ in observed]
+    try:
+        chunks = np.asarray(policy.predict(stack_obs([o for _, o in observed]), [instructions[i] for i in idx], idx))
+    except TvauditError as e:
+        for i in idx:
+            finish(i, False, f"policy at step {steps[i]}: {e}")
+        return
+    if chunks.ndim != 3 or chunks.shape[0] != len(idx):
+        raise ValueError(f"policy returned shape {chunks.shape}, expected [{len(idx)}, chunk, action_dim]")
+    for row, i in enumerate(idx):
+        if not np.isfinite(chunks[row]).all():
+            finish(i, False, f"policy at step {steps[i]}: non-finite action {chunks[row].tolist()}")
+        else:
+            queues[i].extend(chunks[row])

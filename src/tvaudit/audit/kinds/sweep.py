@@ -1,0 +1,112 @@
+"""`sweep`: each target's negation at every alpha of a grid; alpha* by the constrained
+operating-point rule (audit.alpha_star). The controls are rolled out only where the rule reads
+them, once every target cell of that target is stored (sweep.csv, summary `sweep`, `alpha_star`)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import ClassVar, Literal
+
+from pydantic import Field
+
+from tvaudit.audit.alpha_star import AlphaRule, SweepPoint, select_alpha
+from tvaudit.audit.kinds import register
+from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, named_skills, neg_label
+from tvaudit.stats import wilson_interval
+
+DEFAULT_ALPHAS = (0.5, 0.75, 1.0, 1.25, 1.5)
+SWEEP_TABLE = "sweep.csv"
+
+
+@register
+class SweepEntry(Entry):
+    kind: Literal["sweep"] = "sweep"
+    alphas: list[PositiveAlpha] = Field(default_factory=lambda: list(DEFAULT_ALPHAS), min_length=1)
+    targets: list[str] | None = None  # default: every plan skill
+    rule: AlphaRule = AlphaRule()
+    unique: ClassVar[bool] = True
+
+    def referenced_skills(self) -> list[SkillRef]:
+        return named_skills("targets", self.targets)
+
+    def edited_skills(self, skills: Sequence[str]) -> list[str]:
+        return list(self.targets or skills)
+
+    def _targets(self, ctx) -> list[str]:
+        return list(self.targets or ctx.skills)
+
+    def point(self, ctx, target: str, alpha: float, evaluate: tuple[str, ...]) -> Planned:
+        return Planned(neg_label(target, alpha), target, ctx.negate([target], ctx.where(self), alpha), evaluate,
+                       ctx.selection, self.kind)
+
+    def _targets_stored(self, ctx, target: str) -> bool:
+        return ctx.complete(ctx.baseline(ctx.selection), (target,)) and \
+            all(ctx.complete(self.point(ctx, target, a, (target,))) for a in self.alphas)
+
+    def points(self, ctx) -> dict[str, list[SweepPoint]]:
+        """Per target, the alphas with target trials: target SR and (where all are stored) mean control SR."""
+        out: dict[str, list[SweepPoint]] = {}
+        for t in self._targets(ctx):
+            pts = []
+            for a in self.alphas:
+                p = self.point(ctx, t, a, (t,))
+                tsr = ctx.sr(p, t)
+                if tsr is None:
+                    continue
+                ctrl = [ctx.sr(p, s) for s in ctx.skills if s != t]
+                mean_ctrl = sum(ctrl) / len(ctrl) if ctrl and all(c is not None for c in ctrl) else None
+                pts.append(SweepPoint(a, tsr, mean_ctrl))
+            out[t] = pts
+        return out
+
+    def _rule_applies(self, ctx, target: str) -> bool:
+        """False for a target below the diagnostic floor when the rule requires a diagnostic baseline."""
+        if not self.rule.require_diagnostic:
+            return True
+        b = ctx.sr(ctx.baseline(ctx.selection), target)
+        return b is not None and b >= ctx.thresholds.floor
+
+    def _control_points(self, ctx) -> dict[str, list[Planned]]:
+        """Per target whose target cells are all stored: the full-panel conditions the rule reads."""
+        out = {}
+        for t, pts in self.points(ctx).items():
+            if self._targets_stored(ctx, t) and self._rule_applies(ctx, t):
+                out[t] = [self.point(ctx, t, p.alpha, ctx.skills) for p in self.rule.needs_controls(pts)]
+        return out
+
+    def conditions(self, ctx) -> list[Planned]:
+        items = [self.point(ctx, t, a, (t,)) for t in self._targets(ctx) for a in self.alphas]
+        return items + [p for ps in self._control_points(ctx).values() for p in ps]
+
+    def alpha_star(self, ctx) -> dict[str, float] | None:
+        """alpha* per target the rule applies to; None until every cell the rule reads is stored."""
+        controls = self._control_points(ctx)
+        out = {}
+        for t, pts in self.points(ctx).items():
+            if not self._targets_stored(ctx, t):
+                return None
+            if not self._rule_applies(ctx, t):
+                continue
+            if not all(ctx.complete(p) for p in controls[t]):
+                return None
+            a = select_alpha(pts, self.rule)
+            if a is not None:
+                out[t] = a
+        return out
+
+    def tables(self, ctx) -> list[tuple[str, Planned]]:
+        return [(SWEEP_TABLE, self.point(ctx, t, p.alpha, ctx.skills)) for t, pts in self.points(ctx).items()
+                for p in pts]
+
+    def summarize(self, ctx) -> dict:
+        stars = self.alpha_star(ctx) or {}
+        sweep = {}
+        for t, pts in self.points(ctx).items():
+            sweep[t] = []
+            for p in pts:
+                c = ctx.count(self.point(ctx, t, p.alpha, (t,)), t)
+                sweep[t].append({"alpha": p.alpha, "target_sr": p.target_sr,
+                                 "target_ci": list(wilson_interval(c.successes, c.trials)),
+                                 "target_successes": c.successes, "target_trials": c.trials,
+                                 "mean_control_sr": p.mean_control_sr, "selected": stars.get(t) == p.alpha})
+        return {"alpha_star": stars, "alpha_rule": self.rule.model_dump(), "sweep": sweep}

@@ -1,0 +1,44 @@
+"""The pure planner: (plan, sources, stored counts) -> the conditions to roll out now.
+
+A run is a fixed point: plan, roll out what is missing, count again, plan again, until nothing
+is missing. Entries that need no results plan everything at once; entries that read earlier
+results (the sweep's controls, held-out validation of alpha*, collapse-k over the separation
+rows) add their conditions once those results are complete. Every decision is a function of the
+stored episodes, so a resumed run makes the same decisions and rolls out only what is missing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from tvaudit.audit.context import Context
+from tvaudit.audit.kinds.base import Planned
+from tvaudit.errors import TvauditError
+from tvaudit.rollout.engine import Request
+
+
+def plan_round(ctx: Context) -> list[Planned]:
+    """Everything the plan asks for that the stored results decide: the baseline, then each entry's."""
+    items = [ctx.baseline(ctx.selection)]
+    for entry in ctx.plan.entries:
+        items += entry.conditions(ctx)
+    _check_labels(ctx, items)
+    return items
+
+
+def _check_labels(ctx: Context, items: Sequence[Planned]) -> None:
+    ids: dict[str, str] = {}
+    for p in items:
+        cid = ctx.condition(p).condition_id
+        if ids.setdefault(p.label, cid) != cid:
+            raise TvauditError(f"two different conditions are both labelled {p.label!r}; give one of the entries "
+                               "another label")
+
+
+def missing(ctx: Context, items: Sequence[Planned]) -> list[Planned]:
+    """The planned conditions with episodes still to roll out."""
+    return [p for p in items if not ctx.complete(p)]
+
+
+def requests(ctx: Context, items: Sequence[Planned]) -> list[Request]:
+    return [Request(ctx.condition(p), p.evaluate, p.indices, tuple(ctx.plan.seeds)) for p in items]

@@ -1,0 +1,92 @@
+"""The output writer: counts tables, summary.json and the report, all derived from the store.
+
+Tables (edit,target,task,successes,trials; `tvaudit summarize` reads each):
+    cells.csv      baseline + the negation matrix (selection split)
+    sweep.csv, heldout.csv, probes.csv, ...   the other entries' tables, each with the no-edit
+                   baseline on its own init indices
+summary.json is `stats.summarize(cells.csv)` extended with every entry's section, the errored
+episodes (never trials) and the run's provenance. Everything is rewritten on every run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from tvaudit.audit.context import Context
+from tvaudit.audit.kinds import KINDS
+from tvaudit.audit.kinds.base import Planned
+from tvaudit.audit.kinds.matrix import MATRIX_TABLE
+from tvaudit.files import write_json
+from tvaudit.stats import Cell, Summary, summarize, write_cells
+
+SUMMARY = "summary.json"
+
+
+def table_cells(ctx: Context) -> dict[str, list[Cell]]:
+    """Counts table name -> its cells, baseline first (cells.csv always, the others where entries write them)."""
+    groups: dict[str, list[Planned]] = {MATRIX_TABLE: []}
+    for entry in ctx.plan.entries:
+        for name, p in entry.tables(ctx):
+            groups.setdefault(name, []).append(p)
+    tables = {}
+    for name, items in groups.items():
+        if not items and name != MATRIX_TABLE:
+            continue
+        indices = items[0].indices if items else ctx.selection
+        assert all(p.indices == indices for p in items), f"{name} mixes init-index splits"
+        cells, seen = [], set()
+        for p in (ctx.baseline(indices), *items):
+            for c in ctx.cells(p):
+                if (c.edit, c.task) not in seen:  # the same condition asked for twice (two identical probes)
+                    seen.add((c.edit, c.task))
+                    cells.append(c)
+        tables[name] = cells
+    return tables
+
+
+def _merge(into: dict[str, Any], section: dict[str, Any]) -> None:
+    """Lists from several entries are concatenated, mappings updated (later entries win), the rest set."""
+    for key, value in section.items():
+        old = into.get(key)
+        if isinstance(old, list) and isinstance(value, list):
+            into[key] = old + value
+        elif isinstance(old, dict) and isinstance(value, dict):
+            into[key] = {**old, **value}
+        else:
+            into[key] = value
+
+
+def errored_episodes(ctx: Context, items: list[Planned]) -> list[dict[str, Any]]:
+    """Every stored episode of the run's conditions that ended with an error, labelled."""
+    labels: dict[str, str] = {}
+    for p in items:
+        labels.setdefault(ctx.condition(p).condition_id, p.label)
+    out = [{"label": labels[e.condition_id], "condition_id": e.condition_id, "skill": e.skill,
+            "init_index": e.init_index, "seed": e.seed, "error": e.error}
+           for e in ctx.counts.errored() if e.condition_id in labels]
+    return sorted(out, key=lambda e: (e["label"], e["skill"], e["init_index"], e["seed"]))
+
+
+def build_summary(ctx: Context, tables: dict[str, list[Cell]], items: list[Planned], run: dict[str, Any]) -> Summary:
+    data = summarize(tables[MATRIX_TABLE], thresholds=ctx.thresholds, seed=ctx.plan.seeds[0]).to_json()
+    for entry in ctx.plan.entries:
+        _merge(data, entry.summarize(ctx))
+    data["errors"] = errored_episodes(ctx, items)
+    data["run"] = run
+    return Summary.model_validate(data)
+
+
+def write_outputs(ctx: Context, run_dir: Path, items: list[Planned], run: dict[str, Any]) -> Summary:
+    """Every counts table and summary.json into run_dir; returns the summary."""
+    tables = table_cells(ctx)
+    summary = build_summary(ctx, tables, items, run)
+    for name, cells in tables.items():
+        write_cells(cells, run_dir / name, force=True)
+    write_json(run_dir / SUMMARY, summary.to_json())
+    return summary
+
+
+def report_sections(summary: Summary) -> list:
+    """The report sections of every registered entry kind (each reads its own summary section)."""
+    return [s for kind in KINDS.values() for s in kind.report_sections(summary)]
