@@ -37,7 +37,7 @@ class ZeroPolicy(Policy):
         self.obs_spec = {"agentview": ((size, size, 3), "uint8"), "wrist": ((size, size, 3), "uint8"),
                          "proprio": ((8,), "float32")}
 
-    def predict(self, obs, instructions):
+    def predict(self, obs, instructions, slots=None):
         return np.zeros((len(instructions), self.chunk_size, 7))
 
 

@@ -26,7 +26,7 @@ class TinyLiberoPolicy(EditablePolicy):
         size = (image_size, image_size, 3)
         self.obs_spec = {AGENTVIEW: (size, "uint8"), WRIST: (size, "uint8"), PROPRIO: ((8,), "float32")}
 
-    def predict(self, obs, instructions):
+    def predict(self, obs, instructions, slots=None):  # deterministic: slots change nothing
         pool = lambda x: torch.from_numpy(x).float().mean(dim=(1, 2)) / 255.0  # noqa: E731
         x = torch.cat([pool(obs[AGENTVIEW]), pool(obs[WRIST]), torch.from_numpy(obs[PROPRIO])], dim=1)
         with torch.no_grad():

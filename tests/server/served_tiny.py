@@ -1,4 +1,5 @@
-"""A tiny torch policy with a declared observation spec, and a reference editor, for the server tests."""
+"""Tiny torch policies with a declared observation spec (one deterministic, one drawing noise per
+episode slot), and a reference editor, for the server tests."""
 
 from __future__ import annotations
 
@@ -24,9 +25,14 @@ class TinyPolicy(EditablePolicy):
             for p in self.net.parameters():
                 p.copy_(torch.randn(p.shape, generator=g))
         self.delay_s = delay_s
-        self.resets = 0
+        self.resets = []  # the seeds of every reset
+        self.slots = []  # the slots of every predict
 
-    def predict(self, obs, instructions):
+    def predict(self, obs, instructions, slots=None):
+        self.slots.append(slots)
+        return self.mean(obs, instructions)
+
+    def mean(self, obs, instructions):
         time.sleep(self.delay_s)
         b = len(instructions)
         image = torch.from_numpy(obs["image"]).reshape(b, -1).float() / 255.0
@@ -35,11 +41,34 @@ class TinyPolicy(EditablePolicy):
         with torch.no_grad():
             return self.net(x).reshape(b, self.chunk_size, self.action_dim).numpy()
 
-    def reset(self):
-        self.resets += 1
+    def reset(self, seeds=None):
+        self.resets.append(seeds)
 
     def weights(self):
         return dict(self.net.named_parameters())
+
+
+class NoisyPolicy(TinyPolicy):
+    """TinyPolicy plus Gaussian noise drawn, per row, from the stream of the row's episode slot (seeded by
+    seeds[slot] of the last reset; without seeds, by the slot itself); rows run one at a time, so a row's
+    numbers cannot depend on the rest of its batch."""
+
+    stochastic = True
+
+    def reset(self, seeds=None):
+        super().reset(seeds)
+        self.streams = {}
+
+    def predict(self, obs, instructions, slots=None):
+        self.slots.append(slots)
+        seeds = self.resets[-1]
+        out = []
+        for row, slot in enumerate(range(len(instructions)) if slots is None else slots):
+            if slot not in self.streams:
+                self.streams[slot] = torch.Generator().manual_seed(slot if seeds is None else seeds[slot])
+            mean = self.mean({k: v[row:row + 1] for k, v in obs.items()}, instructions[row:row + 1])
+            out.append(mean + torch.randn(mean.shape, generator=self.streams[slot]).numpy())
+        return np.concatenate(out)
 
 
 class ShiftEdit:

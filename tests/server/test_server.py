@@ -36,6 +36,9 @@ def test_health_reports_policy_metadata(server):
     assert remote.obs_spec["image"].shape == (4, 4, 3) and remote.obs_spec["image"].dtype == "uint8"
     assert remote.obs_spec["state"].shape == (5,) and remote.obs_spec["state"].dtype == "float32"
     assert info["edit"] is None and info["editable"] and info["metadata"] == {"checkpoint": "tiny"}
+    assert remote.stochastic is False and remote.max_batch == 256
+    # 2 x 256 rows of (48 uint8 + 5 float32) bytes + 1 MiB: twice a full batch of the declared inputs
+    assert remote.max_body == 2 * 256 * (48 + 20) + 2**20
 
 
 def test_infer_round_trip_is_bitwise_equal_to_local_predict(server, policy):
@@ -48,7 +51,7 @@ def test_infer_round_trip_is_bitwise_equal_to_local_predict(server, policy):
         assert got.dtype == want.dtype and got.shape == (3, 2, 3)
         assert got.tobytes() == want.tobytes()
     remote.reset()
-    assert policy.resets == 1
+    assert policy.resets == [None] and policy.slots == [None] * 3  # the calls without seeds or slots still work
 
 
 def test_float64_state_is_cast_and_float_image_refused(server):
@@ -112,14 +115,14 @@ def test_protocol_mismatch_is_a_clear_error(server, monkeypatch):
     resp = conn.getresponse()
     message = decode(resp.read())
     assert resp.status == 400 and "the client speaks tvaudit policy protocol 999" in message["error"]
-    monkeypatch.setattr(server_mod, "PROTOCOL_VERSION", 2)  # the server now answers as a newer version
-    with pytest.raises(TvauditError, match="the server at http://127.0.0.1:[0-9]+ speaks tvaudit policy protocol 2"):
+    monkeypatch.setattr(server_mod, "PROTOCOL_VERSION", 3)  # the server now answers as a newer version
+    with pytest.raises(TvauditError, match="the server at http://127.0.0.1:[0-9]+ speaks tvaudit policy protocol 3"):
         RemotePolicy(server.url, timeout=5)
 
 
 def test_unknown_endpoint_and_policy_bug_are_reported():
     class Broken(TinyPolicy):
-        def predict(self, obs, instructions):
+        def predict(self, obs, instructions, slots=None):
             raise RuntimeError("cuda out of memory")
 
     with PolicyServer(Broken(), port=0) as s:
@@ -203,7 +206,6 @@ def test_one_worker_per_server_claims_and_leases():
         a.predict(make_obs(3), INSTR)  # a's requests renew its claim; once idle past the lease it lapses
         time.sleep(0.4)
         c = RemotePolicy(s1.url, timeout=5, claim=True)
-        RemotePolicy(s1.url, timeout=5).predict(make_obs(3), INSTR)  # unclaimed clients may still query
         c.close()  # releasing frees the server at once
         RemotePolicy(s2.url, timeout=5).close()  # closing an unclaimed client releases nothing
         assert claim_server([s1.url, s2.url], timeout=5).url == s1.url

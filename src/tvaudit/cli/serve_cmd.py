@@ -9,6 +9,9 @@ import typer
 from rich.console import Console
 
 from tvaudit.errors import TvauditError
+from tvaudit.policies.allowed_paths import AllowedDirs
+from tvaudit.policies.protocol import TOKEN_ENV
+from tvaudit.policies.server import DEFAULT_MAX_BATCH
 
 FAMILIES = ("embedded", "mergevla", "openvla-oft", "lerobot")
 
@@ -51,16 +54,33 @@ def serve(
         "--proprio-projector-class", help="mergevla: module:Class of the proprio projector (default: OFT's).")] = None,
     request_timeout: Annotated[float, typer.Option("--request-timeout", help="Seconds a client may stall.")] = 60.0,
     lease: Annotated[float, typer.Option("--lease", help="Seconds an idle worker's claim on the server lasts.")] = 120.0,
+    token: Annotated[Optional[str], typer.Option(
+        "--token", envvar=TOKEN_ENV, show_default=False,
+        help="Shared token every client must send (required unless --host is loopback; prefer the env var).")] = None,
+    allow_dir: Annotated[Optional[list[Path]], typer.Option(
+        "--allow-dir", help="Directory whose files edits may read (repeatable; default: the checkpoint's directory).")] = None,
+    max_batch: Annotated[int, typer.Option("--max-batch", help="Most rows per inference request.")] = DEFAULT_MAX_BATCH,
+    max_body_mb: Annotated[Optional[float], typer.Option(
+        "--max-body-mb", help="Largest request body in MB (default: twice --max-batch rows of the policy's inputs + 1 MiB).")] = None,
 ) -> None:
     """Serve a policy so audits in other processes / venvs / machines use it (RemotePolicy)."""
     from tvaudit.policies.protocol import ArraySpec
-    from tvaudit.policies.server import PolicyServer
+    from tvaudit.policies.server import PolicyServer, is_loopback
     from tvaudit.rollout.conditions import FileHasher
 
+    # every refusal before the checkpoint is hashed and loaded (minutes for a 7B VLA)
     if policy not in FAMILIES:
         raise TvauditError(f"--policy {policy!r}: choose one of {', '.join(FAMILIES)}")
     if not checkpoint.exists():
         raise TvauditError(f"--checkpoint {checkpoint}: no such file or directory")
+    if not token and not is_loopback(host):
+        raise TvauditError(f"--host {host} is reachable from other machines: give a shared token with --token or "
+                           f"{TOKEN_ENV} (clients send it with RemotePolicy(token=...) or the same variable)")
+    if max_batch < 1:
+        raise TvauditError(f"--max-batch {max_batch}: must be >= 1")
+    if max_body_mb is not None and not max_body_mb > 0:
+        raise TvauditError(f"--max-body-mb {max_body_mb}: must be > 0")
+    allowed = AllowedDirs(allow_dir or [checkpoint if checkpoint.is_dir() else checkpoint.parent])
     console = Console(stderr=True)
     console.print(f"hashing {checkpoint} (the policy identity of every condition) ...")
     identity = f"sha256:{FileHasher()(checkpoint)}"
@@ -70,9 +90,12 @@ def serve(
     metadata = {"family": policy, "checkpoint": str(checkpoint.resolve()), "identity": identity}
     try:
         server = PolicyServer(resident, host=host, port=port, obs_spec=obs_spec, request_timeout=request_timeout,
-                              metadata=metadata, lease_s=lease)
+                              metadata=metadata, lease_s=lease, token=token, allow_dirs=allowed.dirs,
+                              max_batch=max_batch, max_body=None if max_body_mb is None else int(max_body_mb * 1e6))
     except OSError as e:
         raise TvauditError(f"cannot listen on {host}:{port} ({e}); pick another --port") from e
+    console.print(("token required" if token else "no token (loopback only)") + "; edits may read only under "
+                  + ", ".join(map(str, allowed.dirs)))
     console.print(f"serving {type(resident).__name__} ({policy}, {identity[:19]}...) at {server.url}")
     try:
         server.serve_forever()

@@ -1,10 +1,12 @@
 """A Policy that lives behind a `tvaudit serve` policy server.
 
 RemotePolicy is used exactly like a local policy by the rollout engine
-(predict / reset / chunk_size), plus apply_edit(spec) -> handle with revert()
-and clear_edit(), which edit the served policy's weights in place. It keeps
-one keep-alive HTTP connection and can be pickled (to Ray workers): the
-connection is reopened on first use.
+(predict(obs, instructions, slots) / reset(seeds) / chunk_size / stochastic),
+plus apply_edit(spec) -> handle with revert() and clear_edit(), which edit the
+served policy's weights in place. It sends the server's shared token (given,
+or from TVAUDIT_SERVE_TOKEN) with every request, keeps one keep-alive HTTP
+connection and can be pickled (to Ray workers): the connection is reopened on
+first use.
 
 Its weights live on the server: weights() returns a ServedWeights handle, and
 `apply_edit(weights, spec)` below is the edit applier that works for local
@@ -26,7 +28,18 @@ import numpy as np
 
 from tvaudit.errors import TvauditError
 from tvaudit.policies.base import EditablePolicy
-from tvaudit.policies.protocol import CONTENT_TYPE, PROTOCOL_VERSION, ObsSpec, check_version, decode, encode, obs_spec_from_wire
+from tvaudit.policies.protocol import (
+    CONTENT_TYPE,
+    PROTOCOL_VERSION,
+    TOKEN_ENV,
+    ObsSpec,
+    bearer,
+    check_version,
+    decode,
+    encode,
+    obs_spec_from_wire,
+    resolve_token,
+)
 
 # a reused keep-alive connection that the server closed shows up as one of these
 _STALE = (http.client.RemoteDisconnected, BrokenPipeError, ConnectionResetError)
@@ -76,7 +89,7 @@ def apply_edit(weights: Any, spec: Any) -> Any:
 
 
 class RemotePolicy(EditablePolicy):
-    def __init__(self, url: str, timeout: float = 120.0, claim: bool = False):
+    def __init__(self, url: str, timeout: float = 120.0, claim: bool = False, token: str | None = None):
         parts = urlsplit(url if "://" in url else f"http://{url}")
         if parts.scheme != "http" or not parts.hostname:
             raise TvauditError(f"policy server url {url!r} must look like http://HOST:PORT")
@@ -86,10 +99,17 @@ class RemotePolicy(EditablePolicy):
         self._conn: http.client.HTTPConnection | None = None
         self._lock = threading.Lock()
         self.owner: str | None = None
+        self._headers = {"Content-Type": CONTENT_TYPE, **bearer(resolve_token(token))}
         info = self.health()
+        if not info.get("authorized"):
+            sent = "the token sent was refused" if "Authorization" in self._headers else "none was sent"
+            raise TvauditError(f"the policy server at {self.url} requires its shared token ({sent}); pass "
+                               f"token=... (served_runtime kwargs) or set {TOKEN_ENV} to the server's --token")
         self.name = info["policy"]
         self.chunk_size = int(info["chunk_size"])
         self.action_dim = info["action_dim"]
+        self.stochastic = bool(info["stochastic"])
+        self.max_batch, self.max_body = int(info["max_batch"]), int(info["max_body"])
         self.obs_spec: ObsSpec | None = None if info["obs_spec"] is None else obs_spec_from_wire(info["obs_spec"])
         self.metadata = info["metadata"]
         # adopt the server's current edit, so that a reconnecting client sees what is applied
@@ -101,11 +121,13 @@ class RemotePolicy(EditablePolicy):
 
     # --- Policy ---
 
-    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> np.ndarray:
-        return self._call("/infer", {"obs": obs, "instructions": list(instructions), "edit_id": self.edit_id})
+    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str],
+                slots: Sequence[int] | None = None) -> np.ndarray:
+        return self._call("/infer", {"obs": obs, "instructions": list(instructions), "edit_id": self.edit_id,
+                                     "slots": None if slots is None else list(slots)})
 
-    def reset(self) -> None:
-        self._call("/reset", {})
+    def reset(self, seeds: Sequence[int] | None = None) -> None:
+        self._call("/reset", {"seeds": None if seeds is None else list(seeds)})
 
     # --- edits ---
 
@@ -130,7 +152,11 @@ class RemotePolicy(EditablePolicy):
     # --- transport ---
 
     def _call(self, path: str, payload: Mapping[str, Any]) -> Any:
-        return self._request("POST", path, encode({"protocol": PROTOCOL_VERSION, "owner": self.owner, **payload}))
+        body = encode({"protocol": PROTOCOL_VERSION, "owner": self.owner, **payload})
+        if len(body) > self.max_body:  # the server would refuse it (413) after a long upload
+            raise TvauditError(f"a {path} request of {len(body)} bytes exceeds the limit of {self.max_body} bytes of "
+                               f"the policy server at {self.url} (its --max-body-mb); send smaller batches")
+        return self._request("POST", path, body)
 
     def _request(self, method: str, path: str, body: bytes | None) -> Any:
         with self._lock:
@@ -139,7 +165,7 @@ class RemotePolicy(EditablePolicy):
                 if self._conn is None:
                     self._conn = http.client.HTTPConnection(self._host, self._port, timeout=self.timeout)
                 try:
-                    self._conn.request(method, path, body=body, headers={"Content-Type": CONTENT_TYPE})
+                    self._conn.request(method, path, body=body, headers=self._headers)
                     resp = self._conn.getresponse()
                     raw = resp.read()
                     break
@@ -197,18 +223,19 @@ class RemotePolicy(EditablePolicy):
 
 
 def served_runtime(url: str | Sequence[str], suite: str, backend: str = "libero", timeout: float = 120.0,
-                   backend_kwargs: Mapping[str, Any] | None = None):
+                   backend_kwargs: Mapping[str, Any] | None = None, token: str | None = None):
     """Runtime factory for audit plans whose policy is served: an env backend plus a RemotePolicy.
 
     Use it as the plan's `runtime: {factory: tvaudit.policies.client:served_runtime, kwargs: {url, suite},
     edit_applier: tvaudit.policies.client:apply_edit}`. Each worker claims one server (edits are per server):
     with a list of urls, a worker takes the first one no other worker holds. The policy identity (part of
     every condition id) is the checkpoint hash the server reports; the images the backend renders must
-    match the policy's inputs.
+    match the policy's inputs. `token`: the servers' shared token (default: TVAUDIT_SERVE_TOKEN; prefer the
+    environment variable, since a plan's kwargs are recorded with the run).
     """
     from tvaudit.rollout.runtime import Runtime
 
-    policy = claim_server([url] if isinstance(url, str) else list(url), timeout)
+    policy = claim_server([url] if isinstance(url, str) else list(url), timeout, token)
     identity = policy.metadata.get("identity")
     if not identity:
         raise TvauditError(f"the policy server at {policy.url} reports no checkpoint identity; start it with "
@@ -227,12 +254,12 @@ def served_runtime(url: str | Sequence[str], suite: str, backend: str = "libero"
     return Runtime(env_backend, env_backend.suite(suite), policy, str(identity))
 
 
-def claim_server(urls: Sequence[str], timeout: float) -> RemotePolicy:
+def claim_server(urls: Sequence[str], timeout: float, token: str | None = None) -> RemotePolicy:
     """The first of `urls` whose server this process can claim."""
     refused = []
     for u in urls:
         try:
-            return RemotePolicy(u, timeout=timeout, claim=True)
+            return RemotePolicy(u, timeout=timeout, claim=True, token=token)
         except TvauditError as e:
             refused.append(str(e))
     raise TvauditError(f"no policy server could be claimed ({len(urls)} tried): " + "; ".join(refused))

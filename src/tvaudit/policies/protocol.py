@@ -7,11 +7,16 @@ versions fail with a message instead of misreading each other.
 
 The observation spec is what a policy declares it reads: key -> (shape without
 the batch axis, dtype). The server checks every batch against it before the
-policy sees it.
+policy sees it, and checks the episode seeds of /reset and the slots of /infer
+(base.py: slot s of a lockstep batch draws its noise from seeds[s]).
+
+A server started with a shared token answers only requests that carry it in
+`Authorization: Bearer <token>`; both sides read it from TOKEN_ENV by default.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -21,8 +26,10 @@ import numpy as np
 
 from tvaudit.errors import TvauditError
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: per-episode seeds (/reset) and slots (/infer), token, stochastic in /health
 CONTENT_TYPE = "application/msgpack"
+TOKEN_ENV = "TVAUDIT_SERVE_TOKEN"
+SEED_LIMIT = 2**63  # seeds are ints in [0, 2**63): every RNG the policies seed takes them
 _ND = "__ndarray__"
 
 
@@ -54,7 +61,7 @@ def encode(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_default, use_bin_type=True)
 
 
-def decode(body: bytes) -> Any:
+def decode(body: bytes | bytearray) -> Any:
     try:
         return msgpack.unpackb(body, object_hook=_object_hook, raw=False, strict_map_key=False)
     except (msgpack.UnpackException, ValueError, TypeError) as e:
@@ -67,6 +74,53 @@ def check_version(peer_version: Any, peer: str) -> None:
             f"protocol mismatch: {peer} speaks tvaudit policy protocol {peer_version!r}, this side speaks "
             f"{PROTOCOL_VERSION}; install the same tvaudit version on the client and the server"
         )
+
+
+def resolve_token(token: str | None) -> str | None:
+    """The shared token: the one given, else TOKEN_ENV's value; None (or empty) means no token."""
+    token = os.environ.get(TOKEN_ENV) if token is None else token
+    return token or None
+
+
+def bearer(token: str | None) -> dict[str, str]:
+    """The request header that carries `token` (none without a token)."""
+    return {} if token is None else {"Authorization": f"Bearer {token}"}
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def validate_seeds(seeds: Any) -> list[int] | None:
+    """/reset's `seeds`: None, or one int in [0, 2**63) per episode slot of the lockstep batch."""
+    if seeds is None:
+        return None
+    if not isinstance(seeds, list):
+        raise TvauditError(f"seeds must be a list of ints (one per episode slot) or null, got {type(seeds).__name__}")
+    for i, x in enumerate(seeds):
+        if not _is_int(x) or not 0 <= x < SEED_LIMIT:
+            raise TvauditError(f"seeds[{i}] is {x!r}; every seed must be an int in [0, 2**63)")
+    return seeds
+
+
+def validate_slots(slots: Any, rows: int, n_slots: int) -> list[int] | None:
+    """/infer's `slots`: None (rows 0..rows-1), or one distinct int in [0, n_slots) per batch row."""
+    if slots is None:
+        if rows > n_slots:
+            raise TvauditError(f"slots: {rows} rows stand for slots 0..{rows - 1}, but only {n_slots} episode "
+                               "slots are open; reset(seeds) with one seed per env, or send slots")
+        return None
+    if not isinstance(slots, list):
+        raise TvauditError(f"slots must be a list of ints (one per batch row) or null, got {type(slots).__name__}")
+    if len(slots) != rows:
+        raise TvauditError(f"slots has {len(slots)} entries for {rows} batch rows; name one slot per row")
+    for i, x in enumerate(slots):
+        if not _is_int(x) or not 0 <= x < n_slots:
+            raise TvauditError(f"slots[{i}] is {x!r}; a slot is an int in [0, {n_slots}): "
+                               "one of the episodes the last reset started")
+    if len(set(slots)) != rows:
+        raise TvauditError("slots repeat an episode slot; each row of a batch is a different episode")
+    return slots
 
 
 @dataclass(frozen=True)

@@ -144,6 +144,7 @@ def import_ref(ref: str) -> Callable[..., torch.nn.Module]:
 
 class OFTPolicy(EditablePolicy):
     action_dim = ACTION_DIM
+    stochastic = False  # L1-regression head, greedy decoding: seeds and slots change nothing
 
     def __init__(self, vla: Any, processor: Any, action_head: torch.nn.Module, proprio_projector: torch.nn.Module,
                  stats: dict, unnorm_key: str, config: OFTConfig):
@@ -214,7 +215,8 @@ class OFTPolicy(EditablePolicy):
         return {k: v.to(self._device, self._dtype) if v.is_floating_point() else v.to(self._device) for k, v in inputs.items()}
 
     @torch.inference_mode()
-    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> np.ndarray:
+    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str],
+                slots: Sequence[int] | None = None) -> np.ndarray:
         out = np.empty((len(instructions), self.chunk_size, ACTION_DIM), np.float32)
         for i, instruction in enumerate(instructions):  # the reference predict_action takes one sample
             images = [obs[AGENTVIEW][i]] + ([obs[WRIST][i]] if self.config.num_images > 1 else [])
