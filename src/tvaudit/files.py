@@ -3,7 +3,7 @@
 A file is written to a uniquely named temporary sibling, flushed to disk and
 renamed over its destination, so a crash or a kill never leaves half a file and
 two processes writing the same output never share a temporary. The temporary
-is created like any file (mode 0666 minus the user's umask), so outputs on a
+gets the mode of any new file (0666 minus the user's umask), so outputs on a
 shared filesystem are readable the way the user's other files are.
 """
 
@@ -32,6 +32,15 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)  # the only way to read it; set back at once (module import is single-threaded)
+    os.umask(mask)
+    return mask
+
+
+_MODE = 0o666 & ~_current_umask()  # what `open()` would give a new file
+
+
 def _temporary(path: Path) -> Path:
     return path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
 
@@ -46,6 +55,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp, _MODE)  # writers that create the file themselves (safetensors) make it 0600
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -12,7 +12,8 @@ from safetensors.torch import save_file
 from tvaudit.audit.plan import parse_plan
 from tvaudit.audit.runner import run_audit
 from tvaudit.errors import TvauditError
-from tvaudit.policies.client import RemotePolicy, served_runtime
+from tvaudit.audit.runtimes import served_runtime
+from tvaudit.policies.client import RemotePolicy
 from tvaudit.policies.server import PolicyServer
 
 pytestmark = pytest.mark.slow
@@ -30,7 +31,7 @@ def test_served_libero_matrix_runs_end_to_end(tmp_path):
         plan = parse_plan({
             "name": "libero-smoke", "backend": "libero", "suite": "libero_goal", "skills": SKILLS, "trials": 2,
             "runtime": {
-                "factory": "tvaudit.policies.client:served_runtime",
+                "factory": "tvaudit.audit.runtimes:served_runtime",
                 "kwargs": {"url": server.url, "suite": "libero_goal", "backend_kwargs": {
                     "image_size": IMAGE, "render_size": RENDER, "max_steps": {"libero_goal": 8}}},
                 "edit_applier": "tvaudit.policies.client:apply_edit",

@@ -8,7 +8,7 @@ from pathlib import Path
 import yaml
 
 from tvaudit.audit.plan import parse_plan
-from tvaudit.policies.client import served_runtime
+from tvaudit.audit.runtimes import served_runtime
 
 README = Path(__file__).resolve().parents[2] / "README.md"
 # the suite's task names in task order 0 (checked against LIBERO in test_libero_env.py)
@@ -27,4 +27,4 @@ def test_readme_plan_parses_and_names_every_goal_skill(tmp_path):
     assert plan.suite == "libero_goal" and plan.trials == 20 and plan.heldout_trials == 20
     assert [e.kind for e in plan.entries] == ["matrix", "sweep", "heldout"] and plan.entries[0].alpha == 1.0
     assert list(plan.checkpoints.vectors) == GOAL_SKILLS
-    assert plan.runtime.factory == f"tvaudit.policies.client:{served_runtime.__name__}"
+    assert plan.runtime.factory == f"tvaudit.audit.runtimes:{served_runtime.__name__}"

@@ -3,7 +3,6 @@
 import pytest
 from pydantic import ValidationError
 
-from tvaudit.errors import TvauditError
 from tvaudit.stats import Cell, Thresholds, summarize
 from tvaudit.stats.taxonomy import classify
 

@@ -30,7 +30,7 @@ CROSSWALK_CR = {"t0": 43.9, "t2": 64.3, "t3": 51.5, "t5": 65.4, "t6": 63.9}
 
 @pytest.fixture(scope="module")
 def summary():
-    # the paper's seed and resample count (recompute_ninecontrol_stats.py)
+    # the paper's seed and resample count (Supp. B; its own recompute script is not part of tvaudit)
     return summarize(read_cells(DATA), seed=20260725, n_bootstrap=100_000).to_json()
 
 

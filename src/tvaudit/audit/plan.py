@@ -53,6 +53,14 @@ class RuntimeSource(_Model):
     kwargs: dict[str, Any] = Field(default_factory=dict)
     edit_applier: str = "tvaudit.vectors:apply_inplace"
 
+    @field_validator("kwargs")
+    @classmethod
+    def _no_secrets(cls, v: dict[str, Any]) -> dict[str, Any]:
+        if "token" in v:
+            raise ValueError("a policy-server token does not belong in the plan (the plan is recorded in the run "
+                             "directory's store and summary.json); set TVAUDIT_SERVE_TOKEN in the environment instead")
+        return v
+
 
 class _Source(BaseModel):
     """Where a plan came from: the file and its composed YAML tree (for line numbers)."""

@@ -35,9 +35,8 @@ from PIL import Image
 
 from tvaudit.envs.base import ClosedLoopEnv, EnvBackend, Skill, Suite
 from tvaudit.errors import TvauditError
+from tvaudit.observations import AGENTVIEW, PROPRIO, PROPRIO_DIM, WRIST
 
-AGENTVIEW, WRIST, PROPRIO = "agentview", "wrist", "proprio"
-PROPRIO_DIM = 8
 ACTION_DIM = 7
 CAMERAS = {AGENTVIEW: "agentview", WRIST: "robot0_eye_in_hand"}
 # policy steps per episode, after the wait steps (OpenVLA-OFT; LeRobot uses 280 for spatial)

@@ -103,8 +103,8 @@ class RemotePolicy(EditablePolicy):
         info = self.health()
         if not info.get("authorized"):
             sent = "the token sent was refused" if "Authorization" in self._headers else "none was sent"
-            raise TvauditError(f"the policy server at {self.url} requires its shared token ({sent}); pass "
-                               f"token=... (served_runtime kwargs) or set {TOKEN_ENV} to the server's --token")
+            raise TvauditError(f"the policy server at {self.url} requires its shared token ({sent}); set "
+                               f"{TOKEN_ENV} to the server's --token (or pass token= in Python)")
         self.name = info["policy"]
         self.chunk_size = int(info["chunk_size"])
         self.action_dim = info["action_dim"]
@@ -222,38 +222,6 @@ class RemotePolicy(EditablePolicy):
         self._lock = threading.Lock()
 
 
-def served_runtime(url: str | Sequence[str], suite: str, backend: str = "libero", timeout: float = 120.0,
-                   backend_kwargs: Mapping[str, Any] | None = None, token: str | None = None):
-    """Runtime factory for audit plans whose policy is served: an env backend plus a RemotePolicy.
-
-    Use it as the plan's `runtime: {factory: tvaudit.policies.client:served_runtime, kwargs: {url, suite},
-    edit_applier: tvaudit.policies.client:apply_edit}`. Each worker claims one server (edits are per server):
-    with a list of urls, a worker takes the first one no other worker holds. The policy identity (part of
-    every condition id) is the checkpoint hash the server reports; the images the backend renders must
-    match the policy's inputs. `token`: the servers' shared token (default: TVAUDIT_SERVE_TOKEN; prefer the
-    environment variable, since a plan's kwargs are recorded with the run).
-    """
-    from tvaudit.rollout.runtime import Runtime
-
-    policy = claim_server([url] if isinstance(url, str) else list(url), timeout, token)
-    identity = policy.metadata.get("identity")
-    if not identity:
-        raise TvauditError(f"the policy server at {policy.url} reports no checkpoint identity; start it with "
-                           "`tvaudit serve`, which hashes the checkpoint")
-    if backend == "libero":
-        from tvaudit.envs.libero import LiberoBackend
-
-        env_backend = LiberoBackend(**dict(backend_kwargs or {}))
-    else:
-        from tvaudit.audit.runtimes import make_backend
-
-        if backend_kwargs:
-            raise TvauditError(f"backend_kwargs are only understood for the libero backend, not {backend!r}")
-        env_backend = make_backend(backend)
-    _check_inputs(policy, env_backend)
-    return Runtime(env_backend, env_backend.suite(suite), policy, str(identity))
-
-
 def claim_server(urls: Sequence[str], timeout: float, token: str | None = None) -> RemotePolicy:
     """The first of `urls` whose server this process can claim."""
     refused = []
@@ -263,14 +231,3 @@ def claim_server(urls: Sequence[str], timeout: float, token: str | None = None) 
         except TvauditError as e:
             refused.append(str(e))
     raise TvauditError(f"no policy server could be claimed ({len(urls)} tried): " + "; ".join(refused))
-
-
-def _check_inputs(policy: RemotePolicy, env_backend: Any) -> None:
-    """Fail before any rollout when the backend's images do not have the size the policy reads."""
-    size = getattr(env_backend, "image_size", None)
-    if policy.obs_spec is None or size is None:
-        return
-    for key, spec in policy.obs_spec.items():
-        if len(spec.shape) == 3 and spec.shape[:2] != (size, size):
-            raise TvauditError(f"the served policy reads {key!r} at {spec.shape[:2]}, the {env_backend.name} backend "
-                               f"renders {size}x{size}; set backend_kwargs.image_size: {spec.shape[0]}")

@@ -7,7 +7,6 @@ builds its runtime once and then receives only edit specs.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,6 +16,7 @@ import numpy as np
 from tvaudit.envs.base import EnvBackend, Suite
 from tvaudit.errors import TvauditError
 from tvaudit.policies.base import EditablePolicy
+from tvaudit.refs import resolve
 
 DEFAULT_EDIT_APPLIER = "tvaudit.vectors:apply_inplace"
 
@@ -27,17 +27,6 @@ class Runtime:
     suite: Suite
     policy: EditablePolicy
     identity: str  # content identity of the resident (unedited) policy, e.g. the sha256 of theta_goal
-
-
-def resolve(ref: str) -> Callable[..., Any]:
-    """'package.module:attribute' -> the attribute."""
-    module, sep, attr = ref.partition(":")
-    if not sep:
-        raise TvauditError(f"{ref!r} is not an importable reference; write it as 'package.module:function'")
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as e:
-        raise TvauditError(f"cannot import {ref!r} ({e})") from e
 
 
 @dataclass(frozen=True)

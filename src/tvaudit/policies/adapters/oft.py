@@ -31,9 +31,10 @@ import numpy as np
 import torch
 from PIL import Image
 
-from tvaudit.envs.libero import AGENTVIEW, PROPRIO, PROPRIO_DIM, WRIST
 from tvaudit.errors import TvauditError
+from tvaudit.observations import AGENTVIEW, PROPRIO, PROPRIO_DIM, WRIST
 from tvaudit.policies.base import EditablePolicy
+from tvaudit.refs import resolve
 from tvaudit.weights.layouts import head_checkpoints
 from tvaudit.weights.pt import load_pt_state_dict
 
@@ -129,17 +130,11 @@ def remote_class(directory: Path, config_file: str, kinds: Sequence[str], fallba
             return get_class_from_dynamic_module(auto_map[kind], str(directory), local_files_only=True)
     if fallback is not None:
         try:
-            return import_ref(fallback)
+            return resolve(fallback)
         except TvauditError as e:
             raise TvauditError(f"{path}: auto_map names none of {list(kinds)} and {e}; install the MergeVLA / "
                                "OpenVLA-OFT code (`prismatic`) or add an auto_map with the modeling files") from None
     raise TvauditError(f"{path}: auto_map names none of {list(kinds)}; is this an OpenVLA-OFT / MergeVLA checkpoint?")
-
-
-def import_ref(ref: str) -> Callable[..., torch.nn.Module]:
-    from tvaudit.rollout.runtime import resolve
-
-    return resolve(ref)
 
 
 class OFTPolicy(EditablePolicy):
@@ -183,8 +178,8 @@ class OFTPolicy(EditablePolicy):
             vla.vision_backbone.set_num_images_in_input(config.num_images)
         processor = remote_class(directory, "preprocessor_config.json", ("AutoProcessor",),
                                  PRISMATIC_PROCESSOR).from_pretrained(str(directory))
-        head_cls = action_head_class or import_ref(config.action_head_class)
-        proj_cls = proprio_projector_class or import_ref(config.proprio_projector_class)
+        head_cls = action_head_class or resolve(config.action_head_class)
+        proj_cls = proprio_projector_class or resolve(config.proprio_projector_class)
         llm_dim = int(vla.llm_dim)
         action_head = head_cls(input_dim=llm_dim, hidden_dim=llm_dim, action_dim=ACTION_DIM, **config.action_head_kwargs)
         proprio_projector = proj_cls(llm_dim=llm_dim, proprio_dim=PROPRIO_DIM)
