@@ -17,6 +17,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
+from tvaudit.errors import TvauditError
+
 
 def _fsync_dir(d: Path) -> None:
     # makes the rename itself durable (POSIX); some platforms cannot open a directory
@@ -73,3 +75,46 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | str) -> Path:
 def write_json(path: str | os.PathLike[str], value: Any, *, indent: int | None = 1, sort_keys: bool = False) -> Path:
     """`value` as JSON (non-JSON values through str), newline-terminated, written atomically."""
     return write_atomic(path, json.dumps(value, indent=indent, sort_keys=sort_keys, default=str) + "\n")
+
+
+def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
+    """Whether `a` and `b` name one file: the same resolved path, or the same inode on the same
+    device (a hard link, or a symlink that stat follows)."""
+    a, b = Path(a), Path(b)
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        sa, sb = a.stat(), b.stat()
+    except OSError:
+        return False
+    return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+
+
+def check_output(path: str | os.PathLike[str], *, force: bool = False, inputs=(), create_parents: bool = False) -> Path:
+    """Refuse, before anything is written, an output that cannot or must not be written: a
+    directory, one of the command's `inputs` (overwriting it would also falsify the input hashes),
+    an existing file without `force`, a missing or unwritable directory (with `create_parents`,
+    the nearest existing ancestor must be writable)."""
+    path = Path(path)
+    if path.is_dir():
+        raise TvauditError(f"{path} is a directory; give a file path for the output")
+    for source in inputs:
+        if same_file(path, source):
+            raise TvauditError(f"{path} is one of the inputs ({source}); writing it would destroy the input and "
+                               "falsify its recorded hash: write the output to another file")
+    if path.exists() and not force:
+        raise TvauditError(f"{path} already exists; pass --force (force=True) to overwrite it")
+    parent = path.parent
+    while create_parents and not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise TvauditError(f"{path.parent}: output directory does not exist; create it first")
+    probe = _temporary(parent / path.name)  # permissions alone do not tell (root, read-only mounts, ACLs)
+    try:
+        open(probe, "xb").close()
+        probe.unlink()
+    except OSError as e:
+        raise TvauditError(
+            f"{parent}: cannot write the output there ({e.strerror or e}); choose a writable directory"
+        ) from e
+    return path

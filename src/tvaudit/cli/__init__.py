@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from tvaudit.cli import audit_cmd, bank_cmd, serve_cmd, stats_cmd, weights_cmd
-from tvaudit.errors import TvauditError
+from tvaudit.errors import TvauditError, TvauditWarning
 
 app = typer.Typer(
     name="tvaudit",
@@ -19,10 +21,25 @@ app = typer.Typer(
 for _area in (weights_cmd, bank_cmd, audit_cmd, stats_cmd, serve_cmd):
     _area.register(app)
 
+_stderr = Console(stderr=True, soft_wrap=True)  # soft wrap: a message stays one line, whatever the terminal
+
+
+_default_show = warnings.showwarning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    if issubclass(category, TvauditWarning):
+        _stderr.print(f"[bold yellow]warning:[/] {escape(str(message))}", highlight=False)
+    else:
+        _default_show(message, category, filename, lineno, file, line)
+
 
 def main() -> None:
-    try:
-        app()
-    except TvauditError as e:
-        Console(stderr=True).print(f"[bold red]error:[/] {e}", highlight=False)
-        sys.exit(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TvauditWarning)
+        warnings.showwarning = _show_warning
+        try:
+            app()
+        except TvauditError as e:
+            _stderr.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False)
+            sys.exit(2)
