@@ -84,3 +84,10 @@ def test_reader_does_not_modify_input(tmp_path):
     path = write(tmp_path, GOOD)
     read_cells(path)
     assert path.read_text() == GOOD
+
+
+def test_binary_file_is_a_clear_error(tmp_path):
+    p = tmp_path / "cells.csv"
+    p.write_bytes(HEADER.encode() + b"baseline,,t0,\x93\xff\x00,20\n")
+    with pytest.raises(TvauditError, match=r"cells\.csv: not UTF-8 text"):
+        read_cells(p)

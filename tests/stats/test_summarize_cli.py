@@ -65,3 +65,27 @@ def test_errors_before_writing(app, tmp_path):
     assert out.read_text() == "keep"
     res = invoke(app, PHASE1, "--json", out, "--force", "--n-bootstrap", 100)
     assert res.exit_code == 0 and json.loads(out.read_text())["schema"] == "tvaudit.summary/1"
+
+
+@pytest.mark.parametrize("option", ["--json", "--markdown", "--report-dir"])
+@pytest.mark.parametrize("link", ["same path", "symlink"])
+def test_the_counts_table_is_never_an_output(app, tmp_path, option, link):
+    run = tmp_path / "run"
+    run.mkdir()
+    cells = run / "cells.csv"
+    cells.write_bytes(PHASE1.read_bytes())
+    if link == "symlink":
+        (tmp_path / "alias.csv").symlink_to(cells)
+        cells = tmp_path / "alias.csv"
+    target = run if option == "--report-dir" else run / "cells.csv"
+    res = invoke(app, cells, option, target, "--force", "--n-bootstrap", 100)
+    assert isinstance(res.exception, TvauditError) and "is one of the inputs" in str(res.exception), res.output
+    assert (run / "cells.csv").read_bytes() == PHASE1.read_bytes()
+    assert sorted(p.name for p in run.iterdir()) == ["cells.csv"]
+
+
+def test_json_output_that_is_a_directory(app, tmp_path):
+    (tmp_path / "out").mkdir()
+    res = invoke(app, PHASE1, "--json", tmp_path / "out", "--force", "--n-bootstrap", 100)
+    assert isinstance(res.exception, TvauditError) and "is a directory" in str(res.exception)
+    assert list((tmp_path / "out").iterdir()) == []

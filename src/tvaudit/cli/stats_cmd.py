@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.errors import TvauditError
-from tvaudit.files import write_atomic
+from tvaudit.files import check_output, write_atomic
 from tvaudit.provenance import file_sha256, package_versions
 from tvaudit.report import tables, write_report
 from tvaudit.stats import Thresholds, read_cells, summarize, write_cells
@@ -58,10 +58,11 @@ def summarize_cmd(
     """Compute intervals, retention, selectivity, regimes and paired tests from a counts table."""
     outputs = [p for p in (json_out, markdown) if p is not None]
     if report_dir is not None:
+        if report_dir.exists() and not report_dir.is_dir():
+            raise TvauditError(f"--report-dir {report_dir} is a file; give a directory")
         outputs += [report_dir / "cells.csv", report_dir / "summary.json"]
-    for p in outputs:
-        if p.exists() and not force:
-            raise TvauditError(f"{p} exists; pass --force to overwrite it")
+    for p in outputs:  # the counts table is no output: overwriting it would also falsify its recorded hash
+        check_output(p, force=force, inputs=[cells_csv], create_parents=True)
     if n_bootstrap < 1:
         raise TvauditError(f"--n-bootstrap must be >= 1, got {n_bootstrap}")
     cells = read_cells(cells_csv)

@@ -113,33 +113,40 @@ def read_cells(path: str | os.PathLike[str]) -> list[Cell]:
         handle = path.open(newline="", encoding="utf-8-sig")
     except OSError as e:
         raise TvauditError(f"cannot read counts table {path}: {e.strerror or e}") from e
-    with handle:
-        reader = csv.DictReader(handle)
-        header = [h.strip() for h in reader.fieldnames or []]
-        missing = [c for c in COLUMNS if c not in header]
-        if missing:
-            raise TvauditError(
-                f"{path} line 1: missing column(s) {', '.join(missing)}; the header must contain "
-                f"{','.join(COLUMNS)} (found {','.join(header) or 'nothing'})"
-            )
-        reader.fieldnames = header
-        cells = []
-        for record in reader:
-            at = f"{path} line {reader.line_num}"
-            if None in record or any(record.get(c) is None for c in COLUMNS):
-                raise TvauditError(f"{at}: expected {len(header)} fields like the header")
-            values = {c: record[c].strip() for c in COLUMNS}
-            cells.append(
-                Cell(
-                    edit=values["edit"],
-                    target=values["target"] or None,
-                    task=values["task"],
-                    successes=_parse_int(values["successes"], "successes", at),
-                    trials=_parse_int(values["trials"], "trials", at),
-                    where=at,
-                )
-            )
+    try:
+        with handle:
+            cells = _parse_rows(csv.DictReader(handle), path)
+    except UnicodeDecodeError:  # decoded in blocks: the line is not known
+        raise TvauditError(f"{path}: not UTF-8 text (a binary file?); a counts table is a CSV text file") from None
     return validate_cells(cells, str(path))
+
+
+def _parse_rows(reader: csv.DictReader, path: Path) -> list[Cell]:
+    header = [h.strip() for h in reader.fieldnames or []]
+    missing = [c for c in COLUMNS if c not in header]
+    if missing:
+        raise TvauditError(
+            f"{path} line 1: missing column(s) {', '.join(missing)}; the header must contain "
+            f"{','.join(COLUMNS)} (found {','.join(header) or 'nothing'})"
+        )
+    reader.fieldnames = header
+    cells = []
+    for record in reader:
+        at = f"{path} line {reader.line_num}"
+        if None in record or any(record.get(c) is None for c in COLUMNS):
+            raise TvauditError(f"{at}: expected {len(header)} fields like the header")
+        values = {c: record[c].strip() for c in COLUMNS}
+        cells.append(
+            Cell(
+                edit=values["edit"],
+                target=values["target"] or None,
+                task=values["task"],
+                successes=_parse_int(values["successes"], "successes", at),
+                trials=_parse_int(values["trials"], "trials", at),
+                where=at,
+            )
+        )
+    return cells
 
 
 def write_cells(cells: Iterable[Cell], path: str | os.PathLike[str], *, force: bool = False) -> Path:
