@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import builtins
+import errno
+import os
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file as load_safetensors
 from safetensors.torch import save_file
+
+from tvaudit.errors import TvauditWarning
 
 # key -> (shape, goal dtype); int buffers are carried through unchanged
 SHAPES = {
@@ -95,3 +102,38 @@ def goal_dtypes() -> dict[str, torch.dtype]:
     d = {k: dt for k, (_, dt) in SHAPES.items()}
     d[INT_KEY] = torch.int64
     return d
+
+
+@pytest.fixture
+def expert(ckpt, tmp_path):
+    """theta_exp on disk: the base with one tensor moved, so tau = expert - base is not zero."""
+    tensors = {k: v.clone() for k, v in load_safetensors(ckpt["base"]).items()}
+    tensors["projector.fc1.weight"] += 1.0
+    return save(tmp_path / "expert.safetensors", tensors)
+
+
+@pytest.fixture
+def unwritable_dir(tmp_path, monkeypatch):
+    """A directory the user cannot create files in (mode 0555)."""
+    d = tmp_path / "read_only"
+    d.mkdir()
+    d.chmod(0o555)
+    if os.geteuid() == 0:  # root ignores mode bits: fail file creation in d as it fails for a user
+        real_open = builtins.open
+
+        def guarded(file, mode="r", *args, **kwargs):
+            if isinstance(file, (str, os.PathLike)) and Path(file).parent == d and set(mode) & set("wxa+"):
+                raise PermissionError(errno.EACCES, "Permission denied", str(file))
+            return real_open(file, mode, *args, **kwargs)
+
+        monkeypatch.setattr(builtins, "open", guarded)
+    yield d
+    d.chmod(0o755)
+
+
+@pytest.fixture(autouse=True)
+def _tvaudit_warnings_are_errors():
+    """A valid input must not warn here; tests of the warnings use pytest.warns."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TvauditWarning)
+        yield

@@ -117,3 +117,70 @@ def test_installed_entry_point_prints_clean_error(ckpt, tmp_path):
     assert "alpha must be > 0" in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "o.safetensors").exists()
     assert res.stdout == ""
+
+
+def tvaudit_main(*args, cwd):
+    code = "from tvaudit.cli import main; main()"
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, cwd=cwd,
+                          check=False)
+
+
+@pytest.mark.parametrize("case", ["alpha overflow", "existing dir", "binary spec"])
+def test_bad_input_is_a_clear_error_before_anything_is_written(ckpt, tmp_path, case):
+    (tmp_path / "outdir").mkdir()
+    (tmp_path / "edit.yaml").write_bytes(b"\x93\xff binary")
+    negate = ["edit", "negate", "--goal", ckpt["goal"], "--vector", ckpt["tau0"]]
+    args, fragment = {
+        "alpha overflow": ([*negate, "--alpha", "1e39", "-o", tmp_path / "o.safetensors"], "alpha must be > 0"),
+        "existing dir": ([*negate, "--alpha", "1", "-o", tmp_path / "outdir"], "outdir is a directory"),
+        "binary spec": (["edit", "--spec", tmp_path / "edit.yaml", "-o", tmp_path / "o.safetensors"],
+                        "not a text file"),
+    }[case]
+    before = sorted(tmp_path.rglob("*"))
+    res = runner.invoke(app, [str(a) for a in args])
+    assert isinstance(res.exception, TvauditError) and fragment in str(res.exception), res.exception
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_long_error_message_is_one_line_with_exit_code_2(ckpt, tmp_path):
+    long = tmp_path / ("a_directory_name_long_enough_that_the_message_is_wider_than_a_terminal_" * 2)
+    long.mkdir()
+    res = tvaudit_main("edit", "negate", "--goal", ckpt["goal"], "--vector", ckpt["tau0"], "--alpha", "1e39",
+                       "-o", long / "o.safetensors", cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.startswith("error: ") and res.stderr.count("\n") == 1 and "alpha must be > 0" in res.stderr
+    assert "Traceback" not in res.stderr and res.stdout == ""
+    assert list(long.iterdir()) == []
+
+
+def test_zero_task_vector_warns_in_one_line_and_strict_refuses(ckpt, tmp_path):
+    copy = tmp_path / "copy_of_base.safetensors"
+    copy.write_bytes(ckpt["base"].read_bytes())
+    res = tvaudit_main("vector", copy, ckpt["base"], "-o", "zero.safetensors", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.startswith("warning: ") and res.stderr.count("\n") == 1 and "is zero" in res.stderr
+    assert json.loads((tmp_path / "zero.manifest.json").read_text())["params"]["norm"] == 0.0
+    res = runner.invoke(app, ["vector", "--strict", str(copy), str(ckpt["base"]), "-o", "zero_strict.safetensors"])
+    assert isinstance(res.exception, TvauditError) and "is zero" in str(res.exception)
+    assert not list(tmp_path.glob("zero_strict*"))
+
+
+def test_edit_strict_refuses_an_edit_that_changes_nothing(ckpt, tmp_path):
+    args = ["edit", "negate", "--goal", ckpt["goal"], "--vector", ckpt["tau_part"], "--alpha", "1",
+            "--components", "proprio_projector", "-o", tmp_path / "o.safetensors"]
+    res = runner.invoke(app, [str(a) for a in [*args, "--strict"]])
+    assert isinstance(res.exception, TvauditError) and "changes no weight" in str(res.exception)
+    assert not (tmp_path / "o.safetensors").exists()
+    (tmp_path / "edit.yaml").write_text(f"op: negate\ngoal: {ckpt['goal']}\nvectors: [{ckpt['tau_part']}]\n"
+                                        "components: [proprio_projector]\n")
+    res = runner.invoke(app, ["edit", "--spec", str(tmp_path / "edit.yaml"), "-o", str(tmp_path / "o.safetensors"),
+                              "--strict"])
+    assert isinstance(res.exception, TvauditError) and "changes no weight" in str(res.exception)
+    assert not (tmp_path / "o.safetensors").exists()
+
+
+def test_vector_into_unwritable_dir_is_a_clear_error(ckpt, expert, unwritable_dir):
+    res = runner.invoke(app, ["vector", str(expert), str(ckpt["base"]),
+                              "-o", str(unwritable_dir / "tau.safetensors")])
+    assert isinstance(res.exception, TvauditError) and "cannot write the output there" in str(res.exception)
+    assert list(unwritable_dir.iterdir()) == []

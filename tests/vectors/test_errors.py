@@ -7,7 +7,8 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from tvaudit.errors import TvauditError
-from tvaudit.vectors import edit_to_file, load_spec, parse_spec
+from tvaudit.vectors import edit_to_file, load_spec, parse_spec, reversibility
+from tvaudit.weights import open_checkpoint
 
 
 def edit(ckpt, tmp_path, **fields):
@@ -143,3 +144,76 @@ def test_float32_overflow_is_refused(tmp_path):
     with pytest.raises(TvauditError, match="overflows float32 in tensor 'w'"):
         edit_to_file(spec, tmp_path / "o.safetensors")
     assert not (tmp_path / "o.safetensors").exists()
+
+
+@pytest.mark.parametrize(
+    "goal_dtype, goal_value, tau_value, fields, dtype_name",
+    [
+        (torch.float16, 1.0, -1.0, {"alpha": 1e6}, "float16"),  # finite in float32, inf in fp16
+        (torch.bfloat16, torch.finfo(torch.bfloat16).max, -2e36, {"alpha": 1.0}, "bfloat16"),  # rounds past bf16's max
+        (torch.float32, 1e5, 0.0, {"alpha": 1.0, "dtype": "float16"}, "float16"),  # the cast alone overflows
+    ],
+)
+def test_output_that_overflows_its_dtype_is_refused(tmp_path, goal_dtype, goal_value, tau_value, fields, dtype_name):
+    save_file({"w": torch.full((4,), goal_value).to(goal_dtype), "v": torch.ones(3).to(goal_dtype)},
+              str(tmp_path / "g.safetensors"))
+    save_file({"w": torch.full((4,), tau_value), "v": torch.zeros(3)}, str(tmp_path / "t.safetensors"))
+    spec = parse_spec({"op": "negate", "goal": tmp_path / "g.safetensors", "vectors": [tmp_path / "t.safetensors"],
+                       **fields})
+    out = tmp_path / "out" / "o.safetensors"
+    out.parent.mkdir()
+    with pytest.raises(TvauditError, match=f"overflows {dtype_name} in tensor 'w'"):
+        edit_to_file(spec, out)
+    assert list(out.parent.iterdir()) == []
+
+
+@pytest.mark.parametrize("alpha", [1e39, float("inf")])
+def test_alpha_beyond_float32_is_refused_for_every_operator(ckpt, tmp_path, alpha):
+    with pytest.raises(TvauditError, match="alpha must be > 0.*float32.*got"):
+        edit(ckpt, tmp_path, op="negate", vectors=[ckpt["tau0"]], alpha=alpha)
+    with pytest.raises(TvauditError, match="alpha must be > 0.*float32"):
+        parse_spec({"op": "negate", "vectors": ["t"], "alpha_single": alpha})
+    with pytest.raises(TvauditError, match="alpha must be > 0.*float32"):
+        parse_spec({"op": "sequential_negate", "steps": [{"vector": "t", "alpha": alpha}]})
+    for op, extra in [("add", {}), ("compose", {}), ("ties", {"density": 0.5}), ("dare", {"drop": 0.5, "seed": 0}),
+                      ("project", {"mode": "mutual_orthogonal", "vectors": ["a", "b"]})]:
+        with pytest.raises(TvauditError, match="alpha must be > 0.*float32"):
+            parse_spec({"op": op, "vectors": ["t"], "alpha": alpha, **extra})
+    with pytest.raises(TvauditError, match="alpha must be > 0.*float32"):
+        parse_spec({"op": "random", "vector": "t", "seed": 0, "alpha": alpha})
+    with pytest.raises(TvauditError, match="reversibility: alpha"):
+        reversibility(open_checkpoint(ckpt["goal"]), open_checkpoint(ckpt["tau0"]), alpha)
+
+
+def test_rel_norm_factor_beyond_float32_is_refused(ckpt, tmp_path):
+    # ||delta|| = 1e39 ||tau_0||: the factor on tau_0 does not fit float32 (torch would raise mid-edit)
+    with pytest.raises(TvauditError, match=r"effective factor -?1e\+39 .*does not fit float32"):
+        edit(ckpt, tmp_path, op="negate", vectors=[ckpt["tau0"]], alpha=1.0, rel_norm=1e39)
+
+
+def test_binary_edit_spec(tmp_path):
+    p = tmp_path / "edit.yaml"
+    p.write_bytes(b"op: negate\n\x93\xff\x00\x01")
+    with pytest.raises(TvauditError, match=r"edit\.yaml: not a text file"):
+        load_spec(p)
+
+
+def test_existing_directory_as_output(ckpt, tmp_path):
+    spec = parse_spec({"op": "negate", "goal": ckpt["goal"], "vectors": [ckpt["tau0"]], "alpha": 1.0})
+    d = tmp_path / "outdir"
+    d.mkdir()
+    for force in (False, True):
+        with pytest.raises(TvauditError, match="outdir is a directory"):
+            edit_to_file(spec, d, force=force)
+    assert list(d.iterdir()) == []
+
+
+def test_unwritable_output_directory(ckpt, expert, unwritable_dir):
+    from tvaudit.vectors import write_task_vector
+
+    spec = parse_spec({"op": "negate", "goal": ckpt["goal"], "vectors": [ckpt["tau0"]], "alpha": 1.0})
+    with pytest.raises(TvauditError, match="read_only: cannot write the output there .*Permission denied"):
+        edit_to_file(spec, unwritable_dir / "o.safetensors")
+    with pytest.raises(TvauditError, match="read_only: cannot write the output there"):
+        write_task_vector(expert, ckpt["base"], unwritable_dir / "tau.safetensors")
+    assert list(unwritable_dir.iterdir()) == []

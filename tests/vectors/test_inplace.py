@@ -119,3 +119,70 @@ def test_base_anchored_inplace_keeps_large_integer_buffers_exact(ckpt, tmp_path)
                        "vectors": [ckpt["tau0"]]})
     with apply_inplace(weights, spec):
         assert torch.equal(weights[INT_KEY], base[INT_KEY])
+
+
+def test_what_the_edit_changed_matches_an_independent_computation(ckpt):
+    import numpy as np
+
+    from .conftest import bf16_to_f32
+
+    _, weights = resident(ckpt)
+    snap = snapshot(weights)
+    spec = parse_spec({"op": "negate", "vectors": [ckpt["tau0"]], "alpha": 1.5, "components": ["vlm"], "layers": "1"})
+    edit = apply_inplace(weights, spec)
+
+    def f64(t):  # through numpy, bf16 widened from its bit pattern
+        t = t.detach()
+        return (bf16_to_f32(t.view(torch.int16).numpy()) if t.dtype == torch.bfloat16 else t.numpy()).astype(np.float64)
+
+    diff = {k: f64(weights[k]) - f64(snap[k]) for k in weights if weights[k].is_floating_point()}
+    assert edit.changed_keys == {k for k, d in diff.items() if np.any(d != 0)} == {
+        "language_model.model.layers.1.mlp.up_proj.weight", "language_model.model.layers.1.self_attn.q_proj.weight"}
+    assert edit.changed
+    assert edit.delta_sq_norm == pytest.approx(sum((d ** 2).sum() for d in diff.values()), rel=1e-12)
+    edit.revert()
+
+
+@pytest.mark.parametrize("dtype, goal, tau, base_anchored", [
+    (torch.float32, 3e38, -3e38, False),  # the fused float32 add overflows
+    (torch.bfloat16, float(torch.finfo(torch.bfloat16).max), -2e36, False),  # finite in float32, inf in bf16
+    (torch.float16, 1.0, -1e6, False),  # finite in float32, inf in fp16
+    (torch.float16, 0.0, -1e6, True),  # base (fp32) + tau, rounded to the resident fp16
+])
+def test_inplace_edit_that_makes_weights_non_finite_is_reverted_and_refused(tmp_path, dtype, goal, tau, base_anchored):
+    from safetensors.torch import save_file
+
+    weights = {"a": torch.linspace(-1, 1, 6).to(dtype), "w": torch.full((5,), goal).to(dtype)}
+    snap = snapshot(weights)
+    save_file({"w": torch.full((5,), tau)}, str(tmp_path / "t.safetensors"))
+    fields = {"op": "negate", "vectors": [tmp_path / "t.safetensors"], "alpha": 1.0}
+    if base_anchored:
+        save_file({"a": torch.zeros(6), "w": torch.zeros(5)}, str(tmp_path / "b.safetensors"))
+        fields = {"op": "compose", "anchor": "base", "base": tmp_path / "b.safetensors", "how": "sum",
+                  "vectors": [tmp_path / "t.safetensors"], "alpha": 1.0}
+        save_file({"w": torch.full((5,), -tau)}, str(tmp_path / "t.safetensors"))  # compose adds tau
+    with pytest.raises(TvauditError, match=f"makes tensor 'w' non-finite in {dtype}.*restored"):
+        apply_inplace(weights, parse_spec(fields), cache=VectorCache())
+    assert_bitwise(weights, snap)
+
+
+@pytest.mark.parametrize("fields, as_bf16", [
+    ({"vectors": ["tau0"], "alpha": 1e-9}, True),  # bf16 resident weights round 1e-9 * tau away
+    ({"vectors": ["tau_part"], "alpha": 1.0, "components": ["proprio_projector"]}, False),  # no tau there
+])
+def test_inplace_edit_that_changes_nothing_warns_or_is_refused_in_strict_mode(ckpt, fields, as_bf16):
+    from tvaudit.errors import TvauditWarning
+
+    _, weights = resident(ckpt)
+    if as_bf16:
+        weights = {k: v.detach().to(torch.bfloat16) if v.is_floating_point() else v for k, v in weights.items()}
+    snap = snapshot(weights)
+    spec = parse_spec({"op": "negate", **{k: [ckpt[x] for x in v] if k == "vectors" else v for k, v in fields.items()}})
+    with pytest.raises(TvauditError, match="the edit changes no weight"):
+        apply_inplace(weights, spec, strict=True)
+    assert_bitwise(weights, snap)
+    with pytest.warns(TvauditWarning, match="negate edit of the resident weights: the edit changes no weight"):
+        edit = apply_inplace(weights, spec)
+    assert not edit.changed and edit.delta_sq_norm == 0.0 and edit.changed_keys == set()
+    edit.revert()
+    assert_bitwise(weights, snap)

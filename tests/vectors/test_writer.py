@@ -131,3 +131,102 @@ def test_input_hash_cache_notices_changed_files(tmp_path, monkeypatch):
     f.write_bytes(b"b" * 101)
     assert provenance.cached_file_sha256(f) == hashlib.sha256(b"b" * 101).hexdigest()
     assert len(calls) == 2  # size/mtime changed: hashed again
+
+
+@pytest.mark.parametrize("link", ["same path", "symlink", "hard link"])
+def test_output_that_is_an_input_is_refused_even_with_force(ckpt, tmp_path, link):
+    import hashlib
+    import os
+
+    goal = tmp_path / "g.safetensors"
+    goal.write_bytes(ckpt["goal"].read_bytes())
+    out = {"same path": goal, "symlink": tmp_path / "sym.safetensors", "hard link": tmp_path / "hard.safetensors"}[link]
+    if link == "symlink":
+        out.symlink_to(goal.name)
+    elif link == "hard link":
+        os.link(goal, out)
+    before = hashlib.sha256(goal.read_bytes()).hexdigest()
+    for op_fields in ({"goal": goal, "vectors": [ckpt["tau0"]]}, {"goal": ckpt["goal"], "vectors": [out]}):
+        spec = parse_spec({"op": "negate", "alpha": 1.0, **op_fields})
+        with pytest.raises(TvauditError, match=f"{out.name} is one of the inputs"):
+            edit_to_file(spec, out, force=True)
+    assert hashlib.sha256(goal.read_bytes()).hexdigest() == before
+    assert not manifest_path(out).exists()
+
+
+def test_vector_output_that_is_an_input_is_refused(ckpt, expert):
+    from tvaudit.vectors import write_task_vector
+
+    for out in (expert, ckpt["base"]):
+        before = out.read_bytes()
+        with pytest.raises(TvauditError, match="is one of the inputs"):
+            write_task_vector(expert, ckpt["base"], out, force=True)
+        assert out.read_bytes() == before
+
+
+def test_inputs_are_hashed_before_the_output_exists(ckpt, expert, tmp_path, monkeypatch):
+    from tvaudit.vectors import apply, taskvector
+
+    out = tmp_path / "o" / "o.safetensors"
+    out.parent.mkdir()
+    seen = []
+
+    def spy(original):
+        def hashes(sources):
+            seen.append(sorted(p.name for p in out.parent.iterdir()))  # nothing written yet, not even a temp file
+            return original(sources)
+        return hashes
+
+    monkeypatch.setattr(apply, "file_hashes", spy(apply.file_hashes))
+    monkeypatch.setattr(taskvector, "file_hashes", spy(taskvector.file_hashes))
+    edit_to_file(parse_spec({"op": "negate", "goal": ckpt["goal"], "vectors": [ckpt["tau0"]], "alpha": 1.0}), out)
+    out.unlink(), manifest_path(out).unlink()
+    taskvector.write_task_vector(expert, ckpt["base"], out)
+    assert seen == [[], []]
+
+
+def test_manifest_names_keep_decimal_alphas_apart(ckpt, tmp_path):
+    assert manifest_path(tmp_path / "neg.safetensors") == tmp_path / "neg.manifest.json"
+    assert manifest_path(tmp_path / "neg_a1.5") == tmp_path / "neg_a1.5.manifest.json"
+    assert manifest_path(tmp_path / "neg_a1.25") == tmp_path / "neg_a1.25.manifest.json"
+    assert manifest_path(tmp_path / "neg_a1.5.safetensors") == tmp_path / "neg_a1.5.manifest.json"
+    for alpha in ("1.5", "1.25"):
+        spec = parse_spec({"op": "negate", "goal": ckpt["goal"], "vectors": [ckpt["tau0"]], "alpha": float(alpha)})
+        edit_to_file(spec, tmp_path / f"neg_a{alpha}")
+    for alpha in ("1.5", "1.25"):
+        m = json.loads((tmp_path / f"neg_a{alpha}.manifest.json").read_text())
+        assert m["params"]["alpha"] == float(alpha)
+    assert not (tmp_path / "neg_a1.manifest.json").exists()
+
+
+def test_manifest_counts_the_changed_tensors(ckpt, tmp_path):
+    # tau_part covers layers.0 and the action head; restricted to the vlm, 2 tensors change
+    spec = parse_spec({"op": "negate", "goal": ckpt["goal"], "vectors": [ckpt["tau_part"]], "alpha": 1.0,
+                       "components": ["vlm"]})
+    out = edit_to_file(spec, tmp_path / "o.safetensors")
+    got, goal = load_file(str(out)), load_file(str(ckpt["goal"]))
+    changed = sorted(k for k in goal if not torch.equal(got[k], goal[k]))
+    assert changed == ["language_model.model.layers.0.mlp.up_proj.weight",
+                       "language_model.model.layers.0.self_attn.q_proj.weight"]
+    assert json.loads(manifest_path(out).read_text())["params"]["n_changed_tensors"] == len(changed)
+
+
+@pytest.mark.parametrize("fields", [
+    {"vectors": ["tau0"], "alpha": 1e-6, "dtype": "bfloat16"},  # the cast to bf16 rounds 1e-6 * tau away
+    {"vectors": ["tau_part"], "alpha": 1.0, "components": ["proprio_projector"]},  # tau_part has no such tensor
+])
+def test_edit_that_changes_nothing_warns_or_is_refused_in_strict_mode(ckpt, tmp_path, fields):
+    from tvaudit.errors import TvauditWarning
+
+    spec = parse_spec({"op": "negate", "goal": ckpt["goal"], **{k: [ckpt[x] for x in v] if k == "vectors" else v
+                                                                for k, v in fields.items()}})
+    out = tmp_path / "o" / "o.safetensors"
+    out.parent.mkdir()
+    with pytest.raises(TvauditError, match="the edit changes no weight"):
+        edit_to_file(spec, out, strict=True)
+    assert list(out.parent.iterdir()) == []
+    with pytest.warns(TvauditWarning, match="o.safetensors: the edit changes no weight"):
+        edit_to_file(spec, out)
+    assert out.read_bytes() != b"" and json.loads(manifest_path(out).read_text())["params"]["n_changed_tensors"] == 0
+    got, goal = load_file(str(out)), load_file(str(ckpt["goal"]))
+    assert all(torch.equal(got[k], goal[k].to(got[k].dtype)) for k in goal)  # indeed the goal, in the output dtype

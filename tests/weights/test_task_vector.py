@@ -240,3 +240,59 @@ def test_task_vector_files_and_hash(tmp_path):
     cfg["lora_alpha"] = 5
     (d / "adapter_config.json").write_text(json.dumps(cfg))
     assert open_task_vector(d, b).sha256() != before  # the scale is part of the input
+
+
+@pytest.mark.parametrize("how", ["same path", "symlink", "hard link", "same object"])
+def test_expert_that_is_the_base_warns_or_raises_in_strict_mode(tmp_path, how):
+    import os
+
+    from tvaudit.errors import TvauditWarning
+
+    base = write_safetensors(tmp_path / "base.safetensors", tiny_base())
+    expert = {"same path": base, "symlink": tmp_path / "sym.safetensors", "hard link": tmp_path / "hard.safetensors",
+              "same object": None}[how]
+    if how == "symlink":
+        expert.symlink_to(base.name)
+    elif how == "hard link":
+        os.link(base, expert)
+    base_arg = open_checkpoint(base) if how == "same object" else base
+    expert_arg = base_arg if how == "same object" else expert
+    with pytest.raises(TvauditError, match="the expert is the base checkpoint itself.*task vector is zero"):
+        open_task_vector(expert_arg, base_arg, strict=True)
+    with pytest.warns(TvauditWarning, match="task vector is zero"):
+        tau = open_task_vector(expert_arg, base_arg)
+    assert tau.same_files_as_base and all(not tau.get(k).any() for k in tau.keys())
+
+
+def test_expert_in_another_dtype_than_the_base_warns(tmp_path):
+    from tvaudit.errors import TvauditWarning
+
+    base = tiny_base()
+    exp = {k: (v + 0.5).to(torch.float16) if k == "head.weight" else v + 0.5 for k, v in base.items()}
+    with pytest.warns(TvauditWarning, match=r"1 expert tensors are stored in another dtype.*'head\.weight'.*float16 vs "
+                                            r"float32"):
+        tau = open_task_vector(DictSource(exp), DictSource(base))
+    np.testing.assert_allclose(f64(tau.get("head.weight")), f64(exp["head.weight"]) - f64(base["head.weight"]),
+                               rtol=0, atol=1e-6)  # still computed, only flagged
+
+
+def test_write_task_vector_of_an_identical_copy_warns_records_the_norm_and_strict_writes_nothing(tmp_path):
+    from tvaudit.errors import TvauditWarning
+    from tvaudit.vectors import manifest_path, write_task_vector
+
+    base = tiny_base()
+    b = write_safetensors(tmp_path / "base.safetensors", base)
+    copy = write_safetensors(tmp_path / "copy.safetensors", base)
+    out = tmp_path / "out" / "tau.safetensors"
+    out.parent.mkdir()
+    with pytest.raises(TvauditError, match="tau.safetensors: the task vector .*copy.safetensors.* is zero"):
+        write_task_vector(copy, b, out, strict=True)
+    assert list(out.parent.iterdir()) == []
+    with pytest.warns(TvauditWarning, match="is zero"):
+        write_task_vector(copy, b, out)
+    assert json.loads(manifest_path(out).read_text())["params"]["norm"] == 0.0
+    exp = {k: v * 3 for k, v in base.items()}
+    e = write_safetensors(tmp_path / "exp.safetensors", exp)
+    write_task_vector(e, b, out, force=True)  # no warning (they are errors in these tests)
+    want = np.sqrt(sum(((f64(exp[k]) - f64(base[k])) ** 2).sum() for k in base))
+    assert json.loads(manifest_path(out).read_text())["params"]["norm"] == pytest.approx(want, rel=1e-6)

@@ -16,6 +16,8 @@ _console = Console()
 
 Out = Annotated[Path, typer.Option("-o", "--out", help="Output .safetensors (a .manifest.json is written next to it).")]
 Force = Annotated[bool, typer.Option("--force", help="Overwrite an existing output.")]
+Strict = Annotated[bool, typer.Option("--strict", help="Refuse (exit 2, nothing written) instead of warning when the "
+                                      "result is degenerate: a zero task vector, an edit that changes no weight.")]
 
 
 def vector_cmd(
@@ -23,11 +25,12 @@ def vector_cmd(
     base: Annotated[Path, typer.Argument(help="theta_base: the experts' shared initialization.")],
     out: Out,
     force: Force = False,
+    strict: Strict = False,
 ) -> None:
     """Write the task vector tau = EXPERT - BASE (float32)."""
     from tvaudit.vectors.taskvector import write_task_vector
 
-    path = write_task_vector(expert, base, out, force=force)
+    path = write_task_vector(expert, base, out, force=force, strict=strict)
     _console.print(f"wrote {path}", highlight=False)
 
 
@@ -45,6 +48,7 @@ def edit_spec_cmd(
     spec: Annotated[Optional[Path], typer.Option("--spec", help="Edit spec YAML (any operator).")] = None,
     out: Annotated[Optional[Path], typer.Option("-o", "--out", help="Output .safetensors.")] = None,
     force: Force = False,
+    strict: Strict = False,
 ) -> None:
     """Run the edit described by --spec (every operator: negate, sequential_negate, add, compose, ties, dare,
     project, random)."""
@@ -56,7 +60,7 @@ def edit_spec_cmd(
         raise TvauditError("`tvaudit edit` needs --spec EDIT.yaml and -o OUT (or a subcommand: tvaudit edit negate --help)")
     from tvaudit.vectors import edit_to_file, load_spec
 
-    path = edit_to_file(load_spec(spec), out, force=force)
+    path = edit_to_file(load_spec(spec), out, force=force, strict=strict)
     _console.print(f"wrote {path}", highlight=False)
 
 
@@ -74,6 +78,7 @@ def negate_cmd(
     rel_norm: Annotated[Optional[float], typer.Option("--rel-norm", help="Rescale the edit to this multiple of ||tau_1||.")] = None,
     dtype: Annotated[Optional[str], typer.Option("--dtype", help="Output dtype (default: the goal's, per tensor).")] = None,
     force: Force = False,
+    strict: Strict = False,
 ) -> None:
     """theta_goal - alpha * sum_i tau_i, written as a new checkpoint."""
     from tvaudit.vectors import edit_to_file, parse_spec
@@ -81,7 +86,7 @@ def negate_cmd(
     fields = {"op": "negate", "goal": goal, "vectors": vector, "alpha": alpha, "alpha_single": alpha_single,
               "components": components, "layers": layers, "rel_norm": rel_norm, "dtype": dtype}
     spec = parse_spec({k: v for k, v in fields.items() if v is not None}, where="tvaudit edit negate")
-    path = edit_to_file(spec, out, force=force)
+    path = edit_to_file(spec, out, force=force, strict=strict)
     _console.print(f"wrote {path} (alpha={spec.effective_alpha:g})", highlight=False)
 
 

@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tvaudit.errors import TvauditError
+from tvaudit.errors import TvauditError, warn_or_raise
 from tvaudit.vectors import registry
-from tvaudit.vectors.blocks import BlockReader, check_finite, edited_blocks, tensor_blocks
+from tvaudit.vectors.blocks import AppliedDelta, BlockReader, all_finite, check_finite, edited_blocks, tensor_blocks
 from tvaudit.vectors.gram import accumulate_gram, sq_norm
 from tvaudit.vectors.restrict import select_keys
-from tvaudit.vectors.spec import EditSpec, spec_params
+from tvaudit.vectors.spec import FLOAT32_MAX, EditSpec, spec_params
 from tvaudit.vectors.writer import (
     StreamingSafetensorsWriter,
     build_manifest,
@@ -166,6 +166,7 @@ def plan_edit(
     scale = 1.0
     if spec.rel_norm is not None:
         scale = _rel_norm_scale(spec, selected, read, delta, vectors[spec.norm_ref], stats)
+    _check_factors(spec, delta, scale)
     sel = set(selected)
 
     def delta_of(key: str) -> torch.Tensor | None:
@@ -222,6 +223,26 @@ def _rel_norm_scale(spec, selected, read, delta, ref: TensorSource, stats: dict)
     return spec.rel_norm * math.sqrt(ref_sq) / math.sqrt(delta_sq)
 
 
+def _check_factors(spec, delta, scale: float) -> None:
+    """The factors the float32 arithmetic multiplies by must be float32 numbers (a larger Python
+    float makes torch raise mid-edit)."""
+    factors = [scale] if delta.weights is None else [float(w) * scale for w in delta.weights]
+    bad = [f for f in factors if not abs(f) <= FLOAT32_MAX]
+    if bad:
+        raise TvauditError(f"{spec.op}: the edit's effective factor {bad[0]:g} (alpha x rel_norm scaling) does not fit "
+                           f"float32 (|factor| <= {FLOAT32_MAX:.4g}); lower alpha or rel_norm")
+
+
+def _check_changed(applied: AppliedDelta, where: str, strict: bool) -> None:
+    if not applied.changed:
+        warn_or_raise(
+            f"{where}: the edit changes no weight (its delta is zero as stored in the output dtype): an alpha so small "
+            "that the rounding to the output dtype removes it, or components / layers that keep only tensors where "
+            "the vectors are zero",
+            strict,
+        )
+
+
 def _component_map(source: TensorSource):
     from tvaudit.weights.components import component_map_for
 
@@ -234,63 +255,87 @@ def _out_dtype(spec: EditSpec, anchor_dtype: torch.dtype) -> torch.dtype:
     return _DTYPES[spec.dtype]
 
 
-def edit_to_file(spec: EditSpec, out: str | Path, force: bool = False, component_map=None) -> Path:
+def edit_to_file(
+    spec: EditSpec, out: str | Path, force: bool = False, component_map=None, strict: bool = False
+) -> Path:
     """Apply `spec` to its anchor checkpoint and write OUT (+ OUT.manifest.json) atomically.
 
     Memory: plain safetensors inputs are streamed in 4 MiB blocks (a few blocks in memory,
     whatever the tensor size); other sources cost one reused buffer per distinct tensor
     shape; non-linear operators (ties, dare, random) also hold the current tensor's delta.
 
-    Every check (keys, shapes, components, alpha, existing output) happens before the
-    output is created; a non-finite value met while streaming aborts and removes the
-    temp file, so OUT is either complete or absent.
+    Every check (keys, shapes, components, alpha, an output that exists or is one of the
+    inputs) happens before the output is created, and the inputs are hashed before it is
+    written; a non-finite value met while streaming (in an input, or after the cast to the
+    output dtype) aborts and removes the temp file, so OUT is either complete or absent.
+    An edit that changes no weight as written warns (TvauditWarning), or raises TvauditError
+    with `strict` (then nothing is written); the manifest records how many tensors changed.
     """
     out = Path(out)
     anchor_path = spec.anchor_path()
     if anchor_path is None:
         raise TvauditError(f"{spec.op}: `goal:` (the checkpoint to edit) is required to write an edited checkpoint")
-    check_writable(out, force)
     anchor = open_source(anchor_path)
     sources = {p: open_source(p) for p in dict.fromkeys(spec.vector_paths())}
     vectors = [sources[p] for p in spec.vector_paths()]
+    read = [anchor, *sources.values()]
+    check_writable(out, force, inputs=[f for s in read for f in s.files()])
     pool = BufferPool()
     plan = plan_edit(spec, anchor, vectors, component_map or _component_map(anchor), pool)
+    inputs = file_hashes(read)  # before writing (remembered across edits of the same inputs)
     entries = [(k, anchor.info(k).shape, _out_dtype(spec, anchor.info(k).dtype)) for k in plan.keys]
-    readers = {id(s): BlockReader(s, pool) for s in [anchor, *sources.values()]}
+    readers = {id(s): BlockReader(s, pool) for s in read}
     scratch: dict = {}
+    applied = AppliedDelta()
     try:
         with StreamingSafetensorsWriter(out, entries, metadata={"tvaudit_op": spec.op}, force=force) as w:
             for key, _shape, dtype in entries:
-                w.write_parts(key, edited_blocks(readers[id(anchor)], key, plan.block_terms(key, readers), dtype, scratch))
+                terms = plan.block_terms(key, readers)
+                w.write_parts(key, edited_blocks(readers[id(anchor)], key, terms, dtype, scratch, applied))
+            _check_changed(applied, str(out), strict)  # strict: raised before the output is renamed into place
     finally:
         for r in readers.values():
             r.close()
-    inputs = file_hashes([anchor, *sources.values()])  # remembered across edits of the same inputs
-    write_manifest(out, build_manifest(spec.op, inputs, _manifest_params(spec, plan)))
+    write_manifest(out, build_manifest(spec.op, inputs, _manifest_params(spec, plan, applied)))
     return out
 
 
-def _manifest_params(spec: EditSpec, plan: EditPlan) -> dict:
+def _manifest_params(spec: EditSpec, plan: EditPlan, applied: AppliedDelta) -> dict:
     params = spec_params(spec)
     params["effective_alpha"] = getattr(spec, "effective_alpha", getattr(spec, "alpha", None))
     params["n_selected_tensors"] = len(plan.selected)
     params["rel_norm_scale"] = plan.scale
     params.update({k: v for k, v in plan.stats.items() if v is not None})
+    params["n_changed_tensors"] = len(applied.changed)  # 0: the output equals the anchor (in the output dtype)
     return params
 
 
 class InPlaceEdit:
     """An edit applied to live weights; `revert()` restores them bitwise.
 
+    What the edit changed, as the resident dtypes store it: `changed` is whether any weight
+    differs from the anchor (False: the edit is a no-op, e.g. an alpha that the rounding to bf16
+    removes), `changed_keys` names the tensors that differ and `delta_sq_norm` is
+    ||edited - anchor||^2 (float64) over them; the anchor is the resident weights before the
+    edit (theta_goal), or theta_base in the resident dtype for a base-anchored edit.
+
     Keeps a copy of every touched tensor (its dtype, its device): the memory cost is the
     size of the edited part of the model (all of it for a base-anchored edit). Stacked
     edits must be reverted in reverse order of application.
     """
 
-    def __init__(self, weights: MutableMapping[str, torch.Tensor], originals: dict[str, torch.Tensor], plan: EditPlan):
+    def __init__(self, weights: MutableMapping[str, torch.Tensor], originals: dict[str, torch.Tensor], plan: EditPlan,
+                 applied: AppliedDelta | None = None):
         self.weights, self.plan = weights, plan
         self._originals: dict[str, torch.Tensor] | None = originals
         self.touched: list[str] = list(originals)
+        applied = applied or AppliedDelta()
+        self.delta_sq_norm: float = applied.sq_norm
+        self.changed_keys: set[str] = applied.changed
+
+    @property
+    def changed(self) -> bool:
+        return bool(self.changed_keys)
 
     @property
     def active(self) -> bool:
@@ -316,10 +361,16 @@ def apply_inplace(
     spec: EditSpec,
     cache: VectorCache | None = None,
     component_map=None,
+    strict: bool = False,
 ) -> InPlaceEdit:
     """Edit resident weights in place (tensors are written with copy_, so modules that own
     them see the edit). The resident weights are theta_goal (spec.goal is ignored); a
     base-anchored spec overwrites every key with theta_base + delta.
+
+    An edit that makes a weight non-finite (NaN / inf in the resident dtype: a float32, bf16 or
+    fp16 overflow) is reverted and refused with TvauditError before anything can use it. An edit
+    that changes no weight warns (TvauditWarning), or with `strict` is reverted and raises; the
+    returned edit's `delta_sq_norm` / `changed` say what it changed.
     """
     cache = cache or VectorCache()
     goal_view = DictSource(weights, name="<resident weights>")
@@ -333,28 +384,42 @@ def apply_inplace(
     plan = plan_edit(spec, anchor, vectors, component_map or _component_map(goal_view))
     touched = plan.keys if spec.anchor_kind == "base" else plan.selected
     originals: dict[str, torch.Tensor] = {}
+    applied = AppliedDelta(norm=True)
     try:
         with torch.no_grad():
             for key in touched:
                 w = weights[key]
                 originals[key] = w.detach().clone()
                 if spec.anchor_kind == "base":
-                    work = anchor.get(key).to(w.device, torch.float32 if w.is_floating_point() else w.dtype, copy=True)
-                    plan.add_to(key, work)
+                    base = anchor.get(key)
+                    work = base.to(w.device, torch.float32 if w.is_floating_point() else w.dtype, copy=True)
+                    edited = plan.add_to(key, work)
                     w.copy_(work)
+                    ref = base.to(w.device, w.dtype) if edited else None  # theta_base as the resident dtype stores it
                 elif w.dtype == torch.float32:
-                    if not plan.add_to(key, w.detach()):  # fused, in place
-                        del originals[key]
+                    edited = plan.add_to(key, w.detach())  # fused, in place
+                    ref = originals[key]
                 else:
                     work = w.detach().float()
-                    if plan.add_to(key, work):
+                    edited = plan.add_to(key, work)
+                    if edited:
                         w.copy_(work)  # rounds to the resident dtype
-                    else:
-                        del originals[key]
+                    ref = originals[key]
+                if not edited and spec.anchor_kind != "base":
+                    del originals[key]
+                    continue
+                if not all_finite(w):  # base-anchored: theta_base itself may not fit a narrower resident dtype
+                    prior = originals[key] if spec.anchor_kind != "base" else anchor.get(key)
+                    before = "" if all_finite(prior) else " (it held NaN / inf before the edit)"
+                    raise TvauditError(f"<resident weights>: the edit makes tensor {key!r} non-finite in {w.dtype} "
+                                       f"(NaN or inf){before}; lower alpha. The weights were restored")
+                if edited:
+                    applied.add(key, w, ref)
+            _check_changed(applied, f"{spec.op} edit of the resident weights", strict)
     except BaseException:
         InPlaceEdit(weights, originals, plan).revert()
         raise
-    return InPlaceEdit(weights, originals, plan)
+    return InPlaceEdit(weights, originals, plan, applied)
 
 
 class _InfoView(TensorSource):

@@ -15,6 +15,7 @@ from collections.abc import Iterator
 import torch
 
 from tvaudit.errors import TvauditError
+from tvaudit.vectors.gram import sq_distance
 from tvaudit.weights.source import SafetensorsFile, TensorSource, read_safetensors_header
 from tvaudit.weights.validate import check_finite as _full_check_finite
 
@@ -84,17 +85,37 @@ def check_finite(t: torch.Tensor, key: str, where: str) -> None:
         _full_check_finite(t, key, where)
 
 
+class AppliedDelta:
+    """What an edit changed, both sides compared as the output stores them (so a delta that the
+    cast to the output dtype rounds away counts as no change): the keys of the tensors that
+    changed, and with `norm` also ||output - anchor||^2 in float64 (costs about as much as the
+    edit's own arithmetic, so the streamed writer leaves it off)."""
+
+    def __init__(self, norm: bool = False) -> None:
+        self.norm = norm
+        self.sq_norm = 0.0
+        self.changed: set[str] = set()
+
+    def add(self, key: str, out: torch.Tensor, anchor: torch.Tensor) -> None:
+        if torch.equal(out, anchor):  # stops at the first difference: cheap unless nothing changed
+            return
+        self.changed.add(key)
+        if self.norm:
+            self.sq_norm += float(sq_distance(out, anchor))
+
+
 def edited_blocks(anchor: BlockReader, key: str, terms: list[tuple[Iterator[torch.Tensor], float, TensorSource | None]],
-                  dtype: torch.dtype, scratch: dict) -> Iterator[torch.Tensor]:
+                  dtype: torch.dtype, scratch: dict, applied: AppliedDelta | None = None) -> Iterator[torch.Tensor]:
     """anchor[key] + sum_j w_j * term_j, block by block, in `dtype`; terms are block iterators
-    aligned with the anchor's. NaN / inf in any input reaches the sum, so one check of each
-    (cache-hot) result covers every input; the culprit is looked up only on failure."""
+    aligned with the anchor's. Each (cache-hot) result is checked after the cast to `dtype`:
+    NaN / inf in any input reaches it, and so does an overflow of float32 or of a narrower
+    output dtype; the culprit is looked up only on failure. `applied` accumulates the change."""
     for g in anchor.blocks(key):
         parts = [(next(it), w, src) for it, w, src in terms]
         if not parts and (g.dtype == dtype or not g.is_floating_point()):
             for lo in range(0, g.numel(), SUB):  # a copied tensor: only the check
                 if not all_finite(g[lo : lo + SUB]):
-                    _locate_non_finite(anchor.source, key, [])
+                    _locate_non_finite(anchor.source, key, [], dtype)
             yield g
             continue
         in_place = g.dtype == torch.float32 == dtype
@@ -106,19 +127,26 @@ def edited_blocks(anchor: BlockReader, key: str, terms: list[tuple[Iterator[torc
                 scratch[dtype] = torch.empty(BLOCK, dtype=dtype)
             out = scratch[dtype][:n]
         for lo in range(0, n, SUB):
-            work = g[lo : lo + SUB].float()  # a view when float32: the block buffer is ours
+            a = g[lo : lo + SUB]
+            # the anchor as the output stores it; a copy where the sum below overwrites it
+            ref = a.to(dtype, copy=in_place) if parts and applied is not None else None
+            work = a.float()  # a view when float32: the block buffer is ours
             for t, w, _ in parts:
                 work.add_(t[lo : lo + SUB].float(), alpha=w)
-            if not all_finite(work):
-                _locate_non_finite(anchor.source, key, [src for _, _, src in parts])
             if not in_place:
                 out[lo : lo + SUB] = work
+            if not all_finite(out[lo : lo + SUB]):
+                _locate_non_finite(anchor.source, key, [src for _, _, src in parts], dtype)
+            if ref is not None:
+                applied.add(key, out[lo : lo + SUB], ref)
         yield out
 
 
-def _locate_non_finite(anchor: TensorSource, key: str, sources: list[TensorSource | None]) -> None:
+def _locate_non_finite(anchor: TensorSource, key: str, sources: list[TensorSource | None], dtype: torch.dtype) -> None:
     check_finite(anchor.get(key), key, str(anchor.path))
     for src in sources:
         if src is not None:
             check_finite(src.get(key), key, str(src.path))
-    raise TvauditError(f"{anchor.path}: the edit overflows float32 in tensor {key!r}; lower alpha")
+    wider = "" if dtype == torch.float32 else " or write a wider output dtype"
+    raise TvauditError(f"{anchor.path}: the edit overflows {str(dtype).removeprefix('torch.')} in tensor {key!r}; "
+                       f"lower alpha{wider}")

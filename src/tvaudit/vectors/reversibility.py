@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from tvaudit.errors import TvauditError
+from tvaudit.vectors.spec import check_alpha
 from tvaudit.weights.source import TensorSource
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -46,8 +47,7 @@ def round_trip(theta: torch.Tensor, tau: torch.Tensor, alpha: float, dtype: torc
 def reversibility(theta: TensorSource, tau: TensorSource, alpha: float,
                   dtypes: tuple[str, ...] = ("float32", "bfloat16")) -> dict[str, dict]:
     """Round-trip figures per precision, streamed one tensor at a time."""
-    if not alpha > 0:
-        raise TvauditError(f"reversibility: alpha must be > 0, got {alpha}")
+    check_alpha("reversibility", alpha)
     unknown = [d for d in dtypes if d not in _DTYPES]
     if unknown:
         raise TvauditError(f"reversibility: unknown dtype(s) {unknown}; use {sorted(_DTYPES)}")

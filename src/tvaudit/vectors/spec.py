@@ -43,7 +43,7 @@ class _EditBase(BaseModel):
     @classmethod
     def _alpha_positive(cls, v: float | None) -> float | None:
         # one rule for every operator that has an alpha (None: negate's default from alpha_single)
-        return v if v is None else _positive_alpha(cls.model_fields["op"].default, v)
+        return v if v is None else check_alpha(cls.model_fields["op"].default, v)
 
     @field_validator("components", mode="before")
     @classmethod
@@ -101,9 +101,16 @@ class _EditBase(BaseModel):
         return self.model_copy(update={"goal": goal})
 
 
-def _positive_alpha(op: str, alpha: float) -> float:
-    if not (alpha > 0 and math.isfinite(alpha)):
-        raise TvauditError(f"{op}: alpha must be > 0 (the sign is set by the operator), got {alpha}")
+FLOAT32_MAX = 3.4028234663852886e38  # edits are computed in float32: a larger factor cannot be applied
+
+
+def check_alpha(op: str, alpha: float) -> float:
+    """alpha > 0 and representable in float32 (NaN and inf refused)."""
+    if not 0 < alpha <= FLOAT32_MAX:
+        raise TvauditError(
+            f"{op}: alpha must be > 0 (the sign is set by the operator) and at most {FLOAT32_MAX:.4g} "
+            f"(float32 arithmetic), got {alpha}"
+        )
     return alpha
 
 
@@ -143,7 +150,7 @@ class NegateSpec(_Vectors):
 
     @model_validator(mode="after")
     def _check_alpha(self):
-        _positive_alpha("negate", self.effective_alpha)
+        check_alpha("negate", self.effective_alpha)
         return self
 
     @property
@@ -159,7 +166,7 @@ class Step(BaseModel):
     @field_validator("alpha")
     @classmethod
     def _check(cls, v: float) -> float:
-        return _positive_alpha("sequential_negate", v)
+        return check_alpha("sequential_negate", v)
 
 
 class SequentialNegateSpec(_EditBase):
@@ -277,9 +284,11 @@ def load_spec(path: str | Path) -> EditSpec:
     """Read an edit spec from YAML; relative paths inside it are taken relative to the file."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except OSError as e:
         raise TvauditError(f"{path}: cannot read edit spec ({e})") from e
+    except UnicodeDecodeError as e:
+        raise TvauditError(f"{path}: not a text file (byte {e.start} is not UTF-8); an edit spec is YAML") from None
     except yaml.YAMLError as e:
         raise TvauditError(f"{path}: not valid YAML ({e})") from e
     return parse_spec(_resolve_paths(data, path.parent), where=str(path))

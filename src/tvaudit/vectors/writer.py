@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from tvaudit.errors import TvauditError
-from tvaudit.files import atomic_open, write_json
+from tvaudit.files import atomic_open, check_output, write_json
 from tvaudit.provenance import cached_file_sha256, package_versions
 from tvaudit.weights.source import _ST_DTYPES
 
@@ -27,21 +27,20 @@ _DTYPE_CODES = {v: k for k, v in _ST_DTYPES.items()}
 
 
 def manifest_path(out: Path) -> Path:
-    """OUT.safetensors -> OUT.manifest.json (same directory)."""
+    """OUT.safetensors -> OUT.manifest.json (same directory); any other name gets `.manifest.json`
+    appended, so `neg_a1.5` and `neg_a1.25` do not both map to `neg_a1.manifest.json`."""
     out = Path(out)
-    return out.with_name(out.stem + ".manifest.json")
+    if out.suffix == ".safetensors":
+        return out.with_name(out.stem + ".manifest.json")
+    return out.with_name(out.name + ".manifest.json")
 
 
-def check_writable(out: Path, force: bool) -> None:
-    """Refuse to overwrite an existing output (or its manifest) unless force."""
-    out = Path(out)
+def check_writable(out: Path, force: bool, inputs: Iterable[Path] = ()) -> None:
+    """Refuse, before anything is written, an output (or its manifest) that is a directory, one of
+    the `inputs` files, existing without force, or in a missing or unwritable directory."""
+    inputs = list(inputs)
     for p in (out, manifest_path(out)):
-        if p.exists() and not force:
-            raise TvauditError(f"{p} already exists; pass --force (force=True) to overwrite it")
-    if out.is_dir():
-        raise TvauditError(f"{out} is a directory; give a .safetensors file path")
-    if not out.parent.is_dir():
-        raise TvauditError(f"{out.parent}: output directory does not exist; create it first")
+        check_output(p, force=force, inputs=inputs)
 
 
 @dataclass(frozen=True)
