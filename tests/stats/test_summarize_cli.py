@@ -89,3 +89,11 @@ def test_json_output_that_is_a_directory(app, tmp_path):
     res = invoke(app, PHASE1, "--json", tmp_path / "out", "--force", "--n-bootstrap", 100)
     assert isinstance(res.exception, TvauditError) and "is a directory" in str(res.exception)
     assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_missing_or_unreadable_counts_table(app, tmp_path):
+    (tmp_path / "a_dir").mkdir()
+    for path in (tmp_path / "nope.csv", tmp_path / "a_dir"):
+        res = invoke(app, path, "--json", tmp_path / "s.json")
+        assert isinstance(res.exception, TvauditError) and f"cannot read counts table {path}" in str(res.exception)
+    assert not (tmp_path / "s.json").exists()

@@ -74,8 +74,8 @@ def summarize_cmd(
         thresholds = Thresholds(suppressed=suppressed, separation=separation, floor=floor)
     except ValidationError as e:
         raise TvauditError("; ".join(err["msg"].removeprefix("Value error, ") for err in e.errors())) from None
-    inputs = {cells_csv.name: file_sha256(cells_csv)}  # of the bytes read, before anything is written
-    cells = read_cells(cells_csv)
+    cells = read_cells(cells_csv)  # first: a missing or unreadable table is a clear error
+    inputs = {cells_csv.name: file_sha256(cells_csv)}  # before anything is written
     summary = summarize(cells, thresholds=thresholds, seed=seed, n_bootstrap=n_bootstrap)
     summary = summary.model_copy(update={"run": {
         "command": "tvaudit summarize",
