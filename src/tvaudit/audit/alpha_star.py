@@ -1,10 +1,11 @@
 """The constrained operating-point rule that picks alpha* from an alpha sweep.
 
-Paper (Method and Experiments, "Constrained alpha selection"): the smallest swept alpha whose target
-SR is 0 % (configurable: <= target_max), then the highest mean control SR (`prefer: smallest`, the
-default). The Supplement's phrasing, the highest mean control SR among every qualifying alpha, ties
-to the smallest, is `prefer: max_control`. The sweep rolls out controls only where the rule reads
-them: at the smallest qualifying alpha, or at every qualifying alpha for max_control.
+Paper (Method and Experiments, "Constrained alpha selection"): `prefer: smallest` (the default) takes
+the smallest swept alpha whose target SR is 0 % (configurable: <= target_max); the paper's "then the
+highest mean control SR" only breaks ties, and a sweep has one smallest alpha, so the controls are not
+read to choose it. The Supplement's phrasing, the highest mean control SR among every qualifying alpha,
+ties to the smallest, is `prefer: max_control`. The sweep rolls out controls only where the rule reads
+them: at the smallest qualifying alpha (to report them), or at every qualifying alpha for max_control.
 """
 
 from __future__ import annotations

@@ -126,3 +126,16 @@ class ProbeEntry(Entry):
 
     def summarize(self, ctx: Context) -> dict[str, Any]:
         return {"probes": [ctx.probe_summary(p) for p in self.probes(ctx)]}
+
+
+class TargetProbe(ProbeEntry):
+    """A probe of one target's task vector (sign, random direction, component restriction)."""
+
+    target: str
+    evaluate: list[str] | None = None
+
+    def referenced_skills(self) -> list[SkillRef]:
+        return [(("target",), self.target)] + super().referenced_skills()
+
+    def edited_skills(self, skills: Sequence[str]) -> list[str]:
+        return [self.target]

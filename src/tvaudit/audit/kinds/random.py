@@ -8,23 +8,15 @@ from typing import Literal
 from pydantic import Field
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import Planned, PositiveAlpha, ProbeEntry, Seed, SkillRef, alpha_label
+from tvaudit.audit.kinds.base import Planned, PositiveAlpha, Seed, TargetProbe, alpha_label
 
 
 @register
-class RandomEntry(ProbeEntry):
+class RandomEntry(TargetProbe):
     kind: Literal["random"] = "random"
-    target: str
     seeds: list[Seed] = Field(default_factory=lambda: [0], min_length=1)
     alpha: PositiveAlpha = 1.0
     match: Literal["global", "per_tensor"] = "global"
-    evaluate: list[str] | None = None
-
-    def referenced_skills(self) -> list[SkillRef]:
-        return [(("target",), self.target)] + super().referenced_skills()
-
-    def edited_skills(self, skills) -> list[str]:
-        return [self.target]
 
     def probes(self, ctx) -> list[Planned]:
         where = ctx.where(self)

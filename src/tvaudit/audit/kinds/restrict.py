@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import Planned, PositiveAlpha, ProbeEntry, SkillRef, alpha_label
+from tvaudit.audit.kinds.base import Planned, PositiveAlpha, TargetProbe, alpha_label
 
 
 class RestrictVariant(BaseModel):
@@ -25,18 +25,10 @@ class RestrictVariant(BaseModel):
 
 
 @register
-class RestrictEntry(ProbeEntry):
+class RestrictEntry(TargetProbe):
     kind: Literal["restrict"] = "restrict"
-    target: str
     alpha: PositiveAlpha = 1.0
     variants: list[RestrictVariant] = Field(min_length=1)
-    evaluate: list[str] | None = None
-
-    def referenced_skills(self) -> list[SkillRef]:
-        return [(("target",), self.target)] + super().referenced_skills()
-
-    def edited_skills(self, skills) -> list[str]:
-        return [self.target]
 
     def probes(self, ctx) -> list[Planned]:
         out = []

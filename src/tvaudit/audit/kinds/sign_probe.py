@@ -5,21 +5,13 @@ from __future__ import annotations
 from typing import Literal
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import Planned, PositiveAlpha, ProbeEntry, SkillRef, alpha_label
+from tvaudit.audit.kinds.base import Planned, PositiveAlpha, TargetProbe, alpha_label
 
 
 @register
-class SignProbeEntry(ProbeEntry):
+class SignProbeEntry(TargetProbe):
     kind: Literal["sign_probe"] = "sign_probe"
-    target: str
     alpha: PositiveAlpha = 1.0
-    evaluate: list[str] | None = None
-
-    def referenced_skills(self) -> list[SkillRef]:
-        return [(("target",), self.target)] + super().referenced_skills()
-
-    def edited_skills(self, skills) -> list[str]:
-        return [self.target]
 
     def probes(self, ctx) -> list[Planned]:
         where, a, ev = ctx.where(self), alpha_label(self.alpha), self.evaluated(ctx)
