@@ -5,6 +5,7 @@ from safetensors import safe_open
 
 from tvaudit.errors import TvauditError
 from tvaudit.policies.embedded import (
+    EmbeddedModel,
     EmbeddedPolicy,
     PolicyConfig,
     actions_to_bins,
@@ -14,6 +15,7 @@ from tvaudit.policies.embedded import (
     save_checkpoint,
 )
 from tvaudit.policies.language import EMBED_DIM, InstructionEmbeddings
+from tvaudit.policies.models import DemoBatch, HiddenStateModel, LossModel
 
 TINY = dict(width=16, depth=6, proprio_width=8, head_width=16)
 
@@ -54,9 +56,31 @@ def test_key_names_and_hidden_states(embeddings):
     assert blocks == set(range(6))
     assert {k for k in keys if k.startswith("vlm.") and not k.startswith("vlm.blocks.")} == {
         "vlm.lang_proj.weight", "vlm.lang_proj.bias", "vlm.state_proj.weight", "vlm.state_proj.bias", "vlm.norm.weight", "vlm.norm.bias"}
-    policy = EmbeddedPolicy(net, embeddings=embeddings)
-    hidden = policy.hidden_states(_obs(2), ["reach the goal", "push the puck"])
-    assert len(hidden) == 6 and all(h.shape == (2, 16) for h in hidden)
+    model = EmbeddedModel(net, embeddings)
+    assert isinstance(model, LossModel) and isinstance(model, HiddenStateModel)
+    assert model.hidden_layers() == ["vlm.embed", *(f"vlm.blocks.{i}" for i in range(6)), "vlm.norm"]
+    obs, words = _obs(2), ["reach the goal", "push the puck"]
+    hidden = model.hidden_states(obs, words)
+    assert list(hidden) == model.hidden_layers() and all(h.shape == (2, 16) for h in hidden.values())
+    # by hand: the embedding, then each block on the previous state, then the final norm
+    lang = torch.from_numpy(embeddings.get(words))
+    h = net.vlm.lang_proj(lang) + net.vlm.state_proj(torch.from_numpy(obs["state"]))
+    torch.testing.assert_close(hidden["vlm.embed"], h)
+    for i, block in enumerate(net.vlm.blocks):
+        h = block(h)
+        torch.testing.assert_close(hidden[f"vlm.blocks.{i}"], h)
+    torch.testing.assert_close(hidden["vlm.norm"], net.vlm.norm(h))
+    assert list(model.hidden_states(obs, words, ["vlm.norm"])) == ["vlm.norm"]
+    with pytest.raises(TvauditError, match="no hidden layer 'vlm.blocks.9'"):
+        model.hidden_states(obs, words, ["vlm.blocks.9"])
+    # the loss is the network's behaviour-cloning loss, differentiable in the checkpoint's keys
+    batch = DemoBatch(obs, words, np.full((2, 4), 0.25, np.float32))
+    loss = model.loss(batch)
+    torch.testing.assert_close(loss, (net.action_head.net(net.features(lang, torch.from_numpy(obs["state"]))) - 0.25)
+                               .abs().mean())
+    loss.backward()
+    assert {k for k, p in model.named_parameters() if p.grad is not None} == set(net.state_dict())
+    assert EmbeddedPolicy(net, embeddings=embeddings).model().net is net  # a policy's model shares its weights
 
 
 def test_checkpoint_round_trip_and_live_weights(tmp_path, embeddings):

@@ -109,6 +109,65 @@ def test_kill_9_then_resume_loses_and_duplicates_nothing(tmp_path):
         assert outcomes(a) == outcomes(b)
 
 
+POOL_SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+from pathlib import Path
+from rollout.test_executors import requests
+from tvaudit.rollout.conditions import FileHasher
+from tvaudit.rollout.engine import Engine
+from tvaudit.rollout.executors import make_executor
+from tvaudit.rollout.runtime import RuntimeSpec
+from tvaudit.rollout.store import ResultsStore
+rs = RuntimeSpec("rollout.pointmass:build_runtime", {{"n_skills": 3, "step_sleep": 0.01}}, "rollout.pointmass:apply_delta")
+with ResultsStore({store!r}) as store, make_executor("process", rs, Path({store!r}), 2) as ex:
+    Engine(store, ex, batch_episodes=6).run(requests(Path({tmp!r}), FileHasher()))
+"""
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_pool_workers_exit_when_their_driver_is_killed(tmp_path):
+    store = tmp_path / "store.sqlite"
+    proc = subprocess.Popen([sys.executable, "-c", POOL_SCRIPT.format(tests=TESTS_DIR, tmp=str(tmp_path),
+                                                                     store=str(store))])
+    deadline, workers = time.time() + 120, []
+    while time.time() < deadline and proc.poll() is None:
+        workers = [c for c in _children(proc.pid) if _children(c) == [] and _alive(c)]
+        if store.exists() and len(workers) >= 2:
+            with ResultsStore(store) as s:
+                if s.count() >= 6:  # the pool is up and rolling out
+                    break
+        time.sleep(0.05)
+    assert proc.poll() is None and len(workers) >= 2, "the pool never started, or the run ended too early"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    gone_by = time.time() + 5
+    while time.time() < gone_by and any(_alive(w) for w in workers):
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "pool workers outlived their driver"
+
+
 def test_process_workers_must_be_positive(tmp_path):
     from tvaudit.errors import TvauditError
 

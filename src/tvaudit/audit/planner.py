@@ -9,6 +9,7 @@ stored episodes, so a resumed run makes the same decisions and rolls out only wh
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 from tvaudit.audit.context import Context
@@ -21,7 +22,7 @@ def plan_round(ctx: Context) -> list[Planned]:
     """Everything the plan asks for that the stored results decide: the baseline, then each entry's."""
     items = [ctx.baseline(ctx.selection)]
     for entry in ctx.plan.entries:
-        items += entry.conditions(ctx)
+        items += [dataclasses.replace(p, where=ctx.where(entry)) for p in entry.conditions(ctx)]
     _check_labels(ctx, items)
     return items
 

@@ -55,9 +55,11 @@ def validate(plan: AuditPlan, src: Sources, runtime: Runtime) -> list[str]:
                 raise TvauditError(f"{plan.entry_where(entry, *loc)}: unknown skill {s!r}{_did_you_mean(s, skills)}; "
                                    f"the plan's skills are {', '.join(skills)}")
     for s in sorted({s for e in plan.entries for s in e.edited_skills(skills)}):
-        path = src.vector(s, plan.where("entries"))
+        where = plan.where("checkpoints", "vectors", s) if plan.checkpoints is not None else plan.where("bank")
+        path = src.vector(s, where)
         if not Path(path).exists():
-            raise TvauditError(f"task vector of {s!r} not found: {path} (check the plan's checkpoints, or rebuild the bank)")
+            raise TvauditError(f"{where}: task vector of {s!r} not found: {path} (check the plan's checkpoints, or "
+                               "rebuild the bank)")
     if len(plan.seeds) > 1 and not (runtime.policy.stochastic or runtime.backend.stochastic):
         raise TvauditError(
             f"{plan.where('seeds')}: {len(plan.seeds)} seeds, but neither the policy "
@@ -88,7 +90,7 @@ def _dry_apply(runtime: Runtime, src: Sources, ctx: Context, items: Sequence[Pla
         try:
             applier(runtime.policy.weights(), c.spec).revert()
         except TvauditError as e:
-            raise TvauditError(f"condition {c.label!r} ({p.entry}): {e}") from None
+            raise TvauditError(f"{p.where or p.entry}: condition {c.label!r}: {e}") from None
 
 
 def suite_meta(suite: Suite) -> dict[str, Any]:

@@ -77,13 +77,19 @@ class VLM(nn.Module):
         self.blocks = nn.ModuleList(ResidualBlock(cfg.width) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.width)
 
-    def forward(self, lang: torch.Tensor, state: torch.Tensor, hidden: list | None = None) -> torch.Tensor:
+    def forward(self, lang: torch.Tensor, state: torch.Tensor, hidden: dict | None = None) -> torch.Tensor:
+        """The VLM feature; `hidden`, if given, receives every hidden state by layer name (HIDDEN_LAYERS)."""
         h = self.lang_proj(lang) + self.state_proj(state)
-        for block in self.blocks:
+        if hidden is not None:
+            hidden["vlm.embed"] = h
+        for i, block in enumerate(self.blocks):
             h = block(h)
             if hidden is not None:
-                hidden.append(h)
-        return self.norm(h)
+                hidden[f"vlm.blocks.{i}"] = h
+        out = self.norm(h)
+        if hidden is not None:
+            hidden["vlm.norm"] = out
+        return out
 
 
 def _mlp(d_in: int, width: int, d_out: int) -> nn.Sequential:
@@ -173,7 +179,7 @@ class EmbeddedNet(nn.Module):
         self.proprio_projector = ProprioProjector(cfg)
         self.action_head = ActionHead(cfg, cfg.width + cfg.proprio_width)
 
-    def features(self, lang: torch.Tensor, state: torch.Tensor, hidden: list | None = None) -> torch.Tensor:
+    def features(self, lang: torch.Tensor, state: torch.Tensor, hidden: dict | None = None) -> torch.Tensor:
         return torch.cat([self.vlm(lang, state, hidden), self.proprio_projector(state)], dim=-1)
 
     def forward(self, lang: torch.Tensor, state: torch.Tensor, target: torch.Tensor, generator=None) -> torch.Tensor:
@@ -342,10 +348,52 @@ class EmbeddedPolicy(EditablePolicy):
             out.append(self.net.action_head.act(self.net.features(args[0], args[1]), args[2])[:n])
         return torch.cat(out).numpy()[:, None, :]
 
+    def model(self) -> EmbeddedModel:
+        """The policy's network as a LossModel / HiddenStateModel, sharing its (possibly edited) weights."""
+        return EmbeddedModel(self.net, self._embeddings)
+
+
+class EmbeddedModel(torch.nn.Module):
+    """An EmbeddedNet behind policies.models' LossModel and HiddenStateModel: instructions go through
+    the frozen sentence encoder, observations are Meta-World's 39-d state, actions 4-d.
+
+    Hidden layers, input side first: `vlm.embed` (the projected instruction + state), `vlm.blocks.<i>`
+    (each residual block's output) and `vlm.norm` (the final VLM hidden state).
+    """
+
+    def __init__(self, net: EmbeddedNet, embeddings: InstructionEmbeddings | None = None):
+        super().__init__()
+        self.net = net
+        self._embeddings = embeddings or InstructionEmbeddings()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, embeddings: InstructionEmbeddings | None = None) -> EmbeddedModel:
+        return cls(load_net(path), embeddings)
+
+    def named_parameters(self, *args, **kwargs):  # keyed like the checkpoint, not under "net."
+        return self.net.named_parameters(*args, **kwargs)
+
+    def _inputs(self, obs, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32))
+        if state.ndim != 2 or state.shape[1] != OBS_DIM or state.shape[0] != len(instructions):
+            raise TvauditError(f"embedded model: obs['state'] must be [B, {OBS_DIM}] with B = {len(instructions)} "
+                               f"instructions (got {tuple(state.shape)})")
+        return torch.from_numpy(self._embeddings.get(list(instructions))), state
+
+    def loss(self, batch, generator: torch.Generator | None = None) -> torch.Tensor:
+        lang, state = self._inputs(batch.obs, batch.instructions)
+        return self.net(lang, state, torch.as_tensor(np.asarray(batch.actions, dtype=np.float32)), generator)
+
+    def hidden_layers(self) -> list[str]:
+        return ["vlm.embed", *(f"vlm.blocks.{i}" for i in range(self.net.cfg.depth)), "vlm.norm"]
+
     @torch.no_grad()
-    def hidden_states(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> list[torch.Tensor]:
-        """Per-block VLM hidden states [B, width] (block 0 first), for representation diagnostics."""
+    def hidden_states(self, obs, instructions: Sequence[str], layers: Sequence[str] | None = None) -> dict[str, torch.Tensor]:
+        known = self.hidden_layers()
+        unknown = [name for name in layers or () if name not in known]
+        if unknown:
+            raise TvauditError(f"embedded model: no hidden layer {unknown[0]!r}; it has {', '.join(known)}")
         lang, state = self._inputs(obs, instructions)
-        hidden: list[torch.Tensor] = []
+        hidden: dict[str, torch.Tensor] = {}
         self.net.vlm(lang, state, hidden)
-        return hidden
+        return {name: hidden[name] for name in (layers or known)}

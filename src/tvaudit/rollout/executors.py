@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -67,8 +69,24 @@ _worker: ResidentWorker | None = None  # the one resident policy of a pool worke
 _worker_store: ResultsStore | None = None
 
 
-def _init_pool_worker(runtime: RuntimeSpec, store_path: str) -> None:
+PARENT_CHECK_S = 0.5  # how often a pool worker checks that its driver is alive
+
+
+def _exit_with(parent: int) -> None:
+    """Exit this worker as soon as `parent` (its driver) is gone: a driver killed with -9 cannot shut its
+    pool down, and an orphaned worker would roll out more episodes and then block on its queue forever,
+    holding its simulators and the store."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="tvaudit-driver-watch", daemon=True).start()
+
+
+def _init_pool_worker(runtime: RuntimeSpec, store_path: str, parent: int) -> None:
     global _worker, _worker_store
+    _exit_with(parent)
     _worker = ResidentWorker(runtime)
     _worker_store = ResultsStore(store_path)
 
@@ -93,7 +111,7 @@ class ProcessExecutor(Executor):
             max_workers=workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_pool_worker,
-            initargs=(runtime, str(store_path)),
+            initargs=(runtime, str(store_path), os.getpid()),
         )
 
     def run(self, batches: Sequence[Batch], on_episode: OnEpisode) -> None:

@@ -52,6 +52,7 @@ class Planned:
     indices: tuple[int, ...]
     entry: str  # the entry kind that planned it
     paraphrase: int | None = None
+    where: str = ""  # the plan's file:line of that entry (set by the planner), for errors
 
 
 def alpha_label(alpha: float) -> str:
