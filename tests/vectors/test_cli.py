@@ -81,7 +81,7 @@ def test_edit_spec_for_every_operator(ckpt, tmp_path):
     }
     from tvaudit.vectors import operator_names
 
-    assert sorted(specs) == operator_names()
+    assert sorted(specs) == [op for op in operator_names() if op != "replace"]  # in place only: test_replace.py
     for op, text in specs.items():
         p = tmp_path / f"{op}.yaml"
         p.write_text("goal: goal.safetensors\n" + text)

@@ -12,6 +12,7 @@ from tvaudit.vectors.spec import (
     NegateSpec,
     ProjectSpec,
     RandomSpec,
+    ReplaceSpec,
     SequentialNegateSpec,
     Step,
     TiesSpec,
@@ -23,7 +24,7 @@ from tvaudit.vectors.writer import StreamingSafetensorsWriter, manifest_path
 
 __all__ = [
     "AddSpec", "ComposeSpec", "DareSpec", "EditPlan", "EditSpec", "Geometry", "InPlaceEdit", "NegateSpec",
-    "ProjectSpec", "RandomSpec", "SequentialNegateSpec", "Step", "StreamingSafetensorsWriter", "TiesSpec",
+    "ProjectSpec", "RandomSpec", "ReplaceSpec", "SequentialNegateSpec", "Step", "StreamingSafetensorsWriter", "TiesSpec",
     "VectorCache", "apply_inplace", "component_norms", "cosine_matrix", "edit_to_file", "load_spec",
     "manifest_path", "operator_names", "parse_spec", "plan_edit", "reversibility",
     "write_task_vector",

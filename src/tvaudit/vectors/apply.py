@@ -272,6 +272,8 @@ def edit_to_file(
     with `strict` (then nothing is written); the manifest records how many tensors changed.
     """
     out = Path(out)
+    if spec.anchor_kind == "checkpoint":
+        raise TvauditError(f"{spec.op}: applies in place only (written to a file, its result is the checkpoint itself)")
     anchor_path = spec.anchor_path()
     if anchor_path is None:
         raise TvauditError(f"{spec.op}: `goal:` (the checkpoint to edit) is required to write an edited checkpoint")
@@ -365,7 +367,8 @@ def apply_inplace(
 ) -> InPlaceEdit:
     """Edit resident weights in place (tensors are written with copy_, so modules that own
     them see the edit). The resident weights are theta_goal (spec.goal is ignored); a
-    base-anchored spec overwrites every key with theta_base + delta.
+    base-anchored spec overwrites every key with theta_base + delta, a `replace` spec with the
+    checkpoint's value (exactly; its change is measured against theta_goal).
 
     An edit that makes a weight non-finite (NaN / inf in the resident dtype: a float32, bf16 or
     fp16 overflow) is reverted and refused with TvauditError before anything can use it. An edit
@@ -374,15 +377,16 @@ def apply_inplace(
     """
     cache = cache or VectorCache()
     goal_view = DictSource(weights, name="<resident weights>")
-    if spec.anchor_kind == "base":
-        anchor = cache.source(spec.base)
-        check_same_keys(anchor, weights.keys(), "base", "the resident weights")
-        check_shapes(anchor, _InfoView(weights), "base", "the resident weights")
+    overwrite = spec.anchor_kind in ("base", "checkpoint")  # every weight is rewritten from the anchor file
+    if overwrite:
+        anchor = cache.source(spec.anchor_path())
+        check_same_keys(anchor, weights.keys(), spec.anchor_kind, "the resident weights")
+        check_shapes(anchor, _InfoView(weights), spec.anchor_kind, "the resident weights")
     else:
         anchor = _InfoView(weights)
     vectors = [cache.source(p) for p in spec.vector_paths()]
     plan = plan_edit(spec, anchor, vectors, component_map or _component_map(goal_view))
-    touched = plan.keys if spec.anchor_kind == "base" else plan.selected
+    touched = plan.keys if overwrite else plan.selected
     originals: dict[str, torch.Tensor] = {}
     applied = AppliedDelta(norm=True)
     try:
@@ -390,12 +394,15 @@ def apply_inplace(
             for key in touched:
                 w = weights[key]
                 originals[key] = w.detach().clone()
-                if spec.anchor_kind == "base":
+                if overwrite:
                     base = anchor.get(key)
                     work = base.to(w.device, torch.float32 if w.is_floating_point() else w.dtype, copy=True)
                     edited = plan.add_to(key, work)
                     w.copy_(work)
-                    ref = base.to(w.device, w.dtype) if edited else None  # theta_base as the resident dtype stores it
+                    if spec.anchor_kind == "checkpoint":  # a replacement is measured against theta_goal
+                        edited, ref = True, originals[key]
+                    else:
+                        ref = base.to(w.device, w.dtype) if edited else None  # theta_base as the resident dtype stores it
                 elif w.dtype == torch.float32:
                     edited = plan.add_to(key, w.detach())  # fused, in place
                     ref = originals[key]
@@ -405,11 +412,11 @@ def apply_inplace(
                     if edited:
                         w.copy_(work)  # rounds to the resident dtype
                     ref = originals[key]
-                if not edited and spec.anchor_kind != "base":
+                if not edited and not overwrite:
                     del originals[key]
                     continue
                 if not all_finite(w):  # base-anchored: theta_base itself may not fit a narrower resident dtype
-                    prior = originals[key] if spec.anchor_kind != "base" else anchor.get(key)
+                    prior = originals[key] if not overwrite else anchor.get(key)
                     before = "" if all_finite(prior) else " (it held NaN / inf before the edit)"
                     raise TvauditError(f"<resident weights>: the edit makes tensor {key!r} non-finite in {w.dtype} "
                                        f"(NaN or inf){before}; lower alpha. The weights were restored")

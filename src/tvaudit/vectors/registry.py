@@ -60,4 +60,4 @@ def operator_names() -> list[str]:
 
 def _load_all() -> None:
     # importing the operator modules registers them
-    from tvaudit.vectors import compose, dare, negate, project, random, ties  # noqa: F401
+    from tvaudit.vectors import compose, dare, negate, project, random, replace, ties  # noqa: F401

@@ -260,8 +260,37 @@ class RandomSpec(_EditBase):
         return [self.vector]
 
 
+class ReplaceSpec(_EditBase):
+    """Every weight of theta_goal replaced by a checkpoint with the same keys and shapes (a trained
+    copy of theta_goal: an unlearning baseline, a relearned model, theta_base). In place only: the
+    resident weights become the checkpoint's exactly and the revert restores theta_goal bitwise.
+    (theta_goal + (ckpt - theta_goal) rounds twice in float32: after 500 AdamW steps on the embedded
+    l1 policy, 8% of its weights came back different from the trained ones.)"""
+
+    op: Literal["replace"] = "replace"
+    checkpoint: Path
+
+    @property
+    def anchor_kind(self) -> str:
+        return "checkpoint"
+
+    @model_validator(mode="after")
+    def _check_norm_ref(self):  # no vectors: nothing to restrict or rescale
+        if self.components is not None or self.layers is not None or self.rel_norm is not None:
+            raise TvauditError("replace: `components`, `layers` and `rel_norm` do not apply (the whole checkpoint "
+                               "replaces the weights)")
+        return self
+
+    def vector_paths(self) -> list[Path]:
+        return []
+
+    def anchor_path(self) -> Path | None:
+        return self.checkpoint
+
+
 EditSpec = Annotated[
-    Union[NegateSpec, SequentialNegateSpec, AddSpec, ComposeSpec, TiesSpec, DareSpec, ProjectSpec, RandomSpec],
+    Union[NegateSpec, SequentialNegateSpec, AddSpec, ComposeSpec, TiesSpec, DareSpec, ProjectSpec, RandomSpec,
+          ReplaceSpec],
     Field(discriminator="op"),
 ]
 _ADAPTER: TypeAdapter = TypeAdapter(EditSpec)
@@ -294,7 +323,7 @@ def load_spec(path: str | Path) -> EditSpec:
     return parse_spec(_resolve_paths(data, path.parent), where=str(path))
 
 
-PATH_FIELDS = ("goal", "base", "vector", "vectors", "retain")  # fields that hold checkpoint paths
+PATH_FIELDS = ("goal", "base", "vector", "vectors", "retain", "checkpoint")  # fields that hold checkpoint paths
 
 
 def _resolve_paths(data: Any, root: Path) -> Any:
