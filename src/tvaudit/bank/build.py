@@ -242,7 +242,7 @@ class _Builder:
 
     def _prompts(self, suite: str, skills: list[str]) -> np.ndarray:
         s = self.backend.suite(suite)
-        prompts = np.stack([self.embeddings.get([s.skill(k).instruction, *s.skill(k).paraphrases[:3]]) for k in skills])
+        prompts = np.stack([self.embeddings.get(skill_prompts(s, k)) for k in skills])
         self.manifest["embeddings"][f"{suite}/{','.join(skills)}"] = hashlib.sha256(prompts.tobytes()).hexdigest()
         return prompts
 
@@ -322,14 +322,16 @@ class _Builder:
         write_task_vector(self.out / "experts" / skill, self.out / "base.safetensors", out)
         (self.out / "vectors" / f"{skill}.manifest.json").unlink(missing_ok=True)  # its absolute paths point into the build dir
 
-    def multitask_goal(self) -> None:
+    def multitask_goal(self, skills: list[str] | None = None, out: Path | None = None) -> None:
+        """theta_goal's recipe on `skills` (default: the bank's) into `out` (default: the bank's goal)."""
         t0 = time.perf_counter()
-        data = self._demos(self.cfg.suite, self.skills, self.cfg.suite_demos)
+        skills = skills or self.skills
+        data = self._demos(self.cfg.suite, skills, self.cfg.suite_demos)
         net = load_net(self.out / "base.safetensors")
-        self.log(f"theta_goal: multitask fine-tune on {len(self.skills)} skills, {len(data)} samples")
+        self.log(f"theta_goal: multitask fine-tune on {len(skills)} skills, {len(data)} samples")
         self.manifest["loss"]["goal"] = train(net, data, self.cfg.goal_steps, self.cfg.goal_lr, self.cfg.batch_size, self.cfg.seed + 7, self.cfg.sampling)
-        self._with_dagger("goal", net, data, self.skills, self.cfg.goal_dagger_steps, self.cfg.goal_lr, self.cfg.seed + 7)
-        save_checkpoint(net, self.out / "goal.safetensors", {"tvaudit.model": "theta_goal/multitask"})
+        self._with_dagger("goal", net, data, skills, self.cfg.goal_dagger_steps, self.cfg.goal_lr, self.cfg.seed + 7)
+        save_checkpoint(net, out or self.out / "goal.safetensors", {"tvaudit.model": "theta_goal/multitask"})
         self._timed("goal", t0)
 
     def merged_goal(self) -> None:
@@ -368,6 +370,24 @@ class _Builder:
 
 
 PART_KEYS = ("loss", "dagger_success", "dagger_selected", "timing_s")  # what a part adds to the manifest
+
+
+def skill_prompts(suite, skill: str) -> list[str]:
+    """The phrasings a skill's training rows are shown with: its instruction and three paraphrases."""
+    s = suite.skill(skill)
+    return [s.instruction, *s.paraphrases[:3]]
+
+
+def retrain_goal(bank: Bank, without: str, out: Path, log: Callable[[str], None] | None = None) -> dict:
+    """The leave-one-task-out oracle: theta_goal's own recipe (the multitask fine-tune of theta_base with
+    its steps, lr, DAgger rounds and seeds) on the bank's skills without `without`, into `out` (one
+    torch thread). Returns the recipe's manifest entries (demonstrations, losses, DAgger success, time)."""
+    if without not in bank.skills:
+        raise TvauditError(f"bank {bank.root.name}: no skill {without!r} to leave out; it has {', '.join(bank.skills)}")
+    builder = _Builder(bank.config, bank.root, log or (lambda _m: None))
+    with torch_threads(1):
+        builder.multitask_goal([s for s in bank.skills if s != without], Path(out))
+    return {key: builder.manifest[key] for key in ("demos", *PART_KEYS)}
 
 
 def _build_part(cfg_json: str, out: str, part: str, log: Callable[[str], None] | None = None) -> dict:

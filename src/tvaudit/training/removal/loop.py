@@ -54,7 +54,7 @@ def run(model: LossModel, make_step: MakeStep, budgets: Sequence[int], rule: Tra
     out = Trained()
     running: dict[str, list[float]] = {}
     with torch_threads(1):
-        opt = torch.optim.AdamW(params, lr=rule.lr, weight_decay=rule.weight_decay)
+        opt = torch.optim.AdamW(params, lr=rule.lr, weight_decay=rule.weight_decay, foreach=True)
         g = torch.Generator().manual_seed(rule.seed)
         step_loss = make_step(g)
         t0, c0 = time.perf_counter(), time.process_time()

@@ -1,0 +1,87 @@
+"""What the `unlearn` and `relearn` kinds share: the embedded bank they train on, the default
+target, negation's alpha, trained checkpoints as conditions, and the training jobs.
+
+A trained checkpoint becomes a condition through the `replace` edit: its weights replace the
+resident theta_goal's in place (exactly) and are reverted bitwise, so workers never reload a
+model, and its content hash is part of the condition id. Training happens in the driver while a
+kind plans, once the results it depends on are complete (the default target waits for the
+matrix); it is cached by content (bank.removal), so planning again, a resumed run or a repeated
+one finds it and neither retrains nor rolls anything out twice.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+from tvaudit.audit.kinds.base import Planned, alpha_label
+from tvaudit.bank.removal import Job, bank_at, ensure, recipe_steps
+from tvaudit.stats import success_rate, wilson_interval
+from tvaudit.training.removal import TrainRule, get_method, resolved
+
+log = logging.getLogger("tvaudit.training")
+
+FIRST_SEPARATION_ROW = "the first separation row of the matrix, in suite order"
+
+
+def needs_bank(plan: Any, kind: str) -> None:
+    if plan.bank is None:
+        raise ValueError(f"a `{kind}` entry trains on the embedded bank's demonstrations and recipe (`bank:`); for "
+                         "a policy of your own, run tvaudit.training.removal with your model's loss and demonstrations")
+
+
+def bank(ctx):
+    """The plan's embedded bank (theta_goal's directory; its files were checked when the run opened it)."""
+    return bank_at(ctx.sources.goal.parent)
+
+
+def first_separation_row(ctx) -> list[str] | None:
+    """[the first separation row] (or [] if none separates); None until the matrix is complete."""
+    rows = ctx.entry("matrix").separation_rows(ctx)
+    return None if rows is None else rows[:1]
+
+
+def negation_alpha(ctx, alpha: float | None, target: str) -> tuple[bool, float | None]:
+    """(decided, alpha): the entry's alpha, else the sweep's alpha* once the sweep has decided it
+    (None where the target gets none)."""
+    if alpha is not None:
+        return True, alpha
+    stars = ctx.entry("sweep").alpha_star(ctx)
+    return (False, None) if stars is None else (True, stars.get(target))
+
+
+def negation(ctx, where: str, target: str, alpha: float, evaluate, indices, kind: str, label: str) -> Planned:
+    return Planned(label or f"negation@a{alpha_label(alpha)}", target, ctx.negate([target], where, alpha), evaluate,
+                   indices, kind)
+
+
+def replacement(ctx, where: str, label: str, target: str, path, evaluate, indices, kind: str) -> Planned:
+    """A trained checkpoint as a condition: theta_goal replaced by it in place."""
+    return Planned(label, target, ctx.spec({"op": "replace", "checkpoint": str(path)}, where), evaluate, indices, kind)
+
+
+def rule_for(ctx, rule: TrainRule) -> TrainRule:
+    """The rule with `lr: null` resolved to the lr theta_goal was fine-tuned with (the bank's goal_lr)."""
+    return resolved(rule, bank(ctx).config.goal_lr)
+
+
+def removal_job(ctx, method: str, target: str, rule: TrainRule, budgets: Sequence[int]) -> Job:
+    b = bank(ctx)
+    if get_method(method).objective is None:
+        return Job("retrain", str(b.root), method, target, (recipe_steps(b.config),))
+    controls = tuple(s for s in ctx.skills if s != target)
+    return Job("unlearn", str(b.root), method, target, tuple(sorted(budgets)), rule_for(ctx, rule).model_dump_json(),
+               controls)
+
+
+def train(jobs: Sequence[Job]):
+    """Each job's (checkpoints per budget, manifest), training the missing ones."""
+    return ensure(jobs, log=log.info)
+
+
+def counts(ctx, p: Planned, skill: str) -> dict[str, Any]:
+    c = ctx.count(p, skill)
+    return {"successes": c.successes, "trials": c.trials,
+            "sr": success_rate(c.successes, c.trials) if c.trials else None,
+            "ci": list(wilson_interval(c.successes, c.trials)) if c.trials else None}

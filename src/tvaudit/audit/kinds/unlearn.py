@@ -1,0 +1,311 @@
+"""`unlearn`: the removal baselines on a matched panel (the paper's E1, Supp. `tab:ga`).
+
+For each target (default: the first separation row of the matrix, fixed before any E1 rollout)
+every method (tvaudit.training.removal: NegGrad, NegGrad+, Gradient Difference, the
+leave-one-task-out retrain oracle) is trained from theta_goal with its step budgets (one run,
+a checkpoint at each), and each checkpoint is evaluated on the matched panel: the target and
+every control, on the held-out init indices, beside negation at the target's alpha* and the
+no-edit baseline on the same states (whose episodes the `heldout` entry already stored when it
+is the same condition). Counts table e1.csv, summary section `e1` (Panel A: per-control x/n;
+Panel B: target x/n, raw mean control, normalized retention, worst control, and the removal-time
+cost: data, gradient steps, wall and CPU seconds), report section with the cost-retention
+frontier and dose curves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, ClassVar, Literal
+
+from pydantic import Field, field_validator
+
+from tvaudit.audit.kinds import register
+from tvaudit.audit.kinds.base import (
+    Entry,
+    Planned,
+    PositiveAlpha,
+    SkillRef,
+    Trials,
+    named_skills,
+)
+from tvaudit.audit.kinds.trained import (
+    FIRST_SEPARATION_ROW,
+    counts,
+    first_separation_row,
+    needs_bank,
+    negation,
+    negation_alpha,
+    removal_job,
+    replacement,
+    rule_for,
+    train,
+)
+from tvaudit.stats import summarize
+from tvaudit.stats.retention import control_metrics
+from tvaudit.training.removal import RemovalRule, get_method, method_names
+
+E1_TABLE = "e1.csv"
+DEFAULT_METHODS = ("neggrad", "neggrad_plus", "graddiff", "retrain")
+DEFAULT_STEPS = (500, 1000, 2000)
+NEGATION_DATA = "none"
+
+
+def _distinct(values: list, what: str) -> list:
+    repeated = sorted({str(v) for v in values if values.count(v) > 1})
+    if repeated:
+        raise ValueError(f"{what} {repeated[0]} is listed twice")
+    return values
+
+
+@register
+class UnlearnEntry(Entry):
+    kind: Literal["unlearn"] = "unlearn"
+    targets: list[str] | Literal["all"] | None = None  # default: the first separation row of the matrix
+    methods: list[str] = Field(default_factory=lambda: list(DEFAULT_METHODS), min_length=1)
+    steps: list[Trials] = Field(default_factory=lambda: list(DEFAULT_STEPS), min_length=1)  # budgets of one run
+    alpha: PositiveAlpha | None = None  # negation's alpha (default: the sweep's alpha* of each target)
+    rule: RemovalRule = RemovalRule()
+    trials: Trials | None = None  # default: the plan's heldout_trials
+    unique: ClassVar[bool] = True
+
+    @field_validator("methods")
+    @classmethod
+    def _known(cls, v: list[str]) -> list[str]:
+        for name in v:
+            if name not in method_names():
+                get_method(name)  # raises with the names it knows and a suggestion
+        return _distinct(v, "method")
+
+    @field_validator("steps")
+    @classmethod
+    def _sorted(cls, v: list[int]) -> list[int]:
+        return sorted(_distinct(v, "step budget"))
+
+    def referenced_skills(self) -> list[SkillRef]:
+        return named_skills("targets", self.targets if isinstance(self.targets, list) else None)
+
+    def edited_skills(self, skills: Sequence[str]) -> list[str]:
+        return list(skills) if self.targets == "all" else list(self.targets or [])
+
+    def check_plan(self, plan) -> None:
+        needs_bank(plan, self.kind)
+        if self.targets is None and plan.first("matrix") is None:
+            raise ValueError(f"an `unlearn` entry without `targets:` needs a `matrix` entry (its default target is "
+                             f"{FIRST_SEPARATION_ROW})")
+        if self.alpha is None and plan.first("sweep") is None:
+            raise ValueError("an `unlearn` entry needs a `sweep` entry (negation at alpha*) or an explicit `alpha:`")
+
+    # planning ----------------------------------------------------------------------
+    def target_list(self, ctx) -> list[str] | None:
+        """The targets (None until the rule that picks them can be read)."""
+        if self.targets == "all":
+            return list(ctx.skills)
+        return list(self.targets) if self.targets is not None else first_separation_row(ctx)
+
+    def indices(self, ctx) -> tuple[int, ...]:
+        return ctx.heldout(self.trials)
+
+    def _label(self, ctx, target: str, label: str) -> str:
+        return label if len(self.target_list(ctx) or ()) == 1 else f"{target}/{label}"
+
+    def panel(self, ctx) -> list[tuple[Planned, dict[str, Any]]]:
+        """(condition, its cost and provenance) per E1 row, negation first; trains what is not cached."""
+        targets = self.target_list(ctx) or []
+        where, ind = ctx.where(self), self.indices(ctx)
+        jobs = [(t, m, removal_job(ctx, m, t, self.rule, self.steps)) for t in targets for m in self.methods]
+        trained = dict(zip(((t, m) for t, m, _ in jobs), train([j for _, _, j in jobs])))
+        out = []
+        for t in targets:
+            decided, alpha = negation_alpha(ctx, self.alpha, t)
+            if decided and alpha is not None:
+                label = self._label(ctx, t, f"negation@a{alpha:g}")
+                out.append((negation(ctx, where, t, alpha, ctx.skills, ind, self.kind, label),
+                            {"method": "negation", "steps": None, "data": NEGATION_DATA, "gradient_steps": 0}))
+            for m in self.methods:
+                paths, manifest = trained[(t, m)]
+                method = get_method(m)
+                for n, path in paths.items():
+                    budget = manifest["budgets"][str(n)]
+                    label = self._label(ctx, t, m if method.objective is None else f"{m}@{n}")
+                    out.append((replacement(ctx, where, label, t, path, ctx.skills, ind, self.kind),
+                                {"method": m, "steps": None if method.objective is None else n, "data": method.data,
+                                 "gradient_steps": n, "wall_s": budget["wall_s"], "cpu_s": budget["cpu_s"],
+                                 "checkpoint_sha256": budget["sha256"]}))
+        return out
+
+    def conditions(self, ctx) -> list[Planned]:
+        rows = [p for p, _ in self.panel(ctx)]
+        return [ctx.baseline(self.indices(ctx)), *rows] if rows else []
+
+    def tables(self, ctx) -> list[tuple[str, Planned]]:
+        return [(E1_TABLE, p) for p, _ in self.panel(ctx)]
+
+    # summary -----------------------------------------------------------------------
+    def summarize(self, ctx) -> dict:
+        targets = self.target_list(ctx)
+        base = ctx.baseline(self.indices(ctx))
+        section: dict[str, Any] = {"target_rule": "plan" if self.targets is not None else FIRST_SEPARATION_ROW,
+                                   "init_indices": list(self.indices(ctx)), "methods": list(self.methods),
+                                   "steps": list(self.steps), "rule": rule_for(ctx, self.rule).model_dump(),
+                                   "targets": {}}
+        if targets == []:
+            section["note"] = "no row of the matrix separates, so there is no default E1 target"
+        panel = self.panel(ctx)
+        for t in targets or []:
+            mine = [(p, cost) for p, cost in panel if p.target == t]
+            cells = ctx.cells(base) + [c for p, _ in mine for c in ctx.cells(p)]
+            decided, alpha = negation_alpha(ctx, self.alpha, t)
+            entry: dict[str, Any] = {"alpha": alpha, "alpha_source": "plan" if self.alpha is not None else "alpha*",
+                                     "rows": []}
+            if decided and alpha is None:
+                entry["note"] = f"the sweep gave {t!r} no alpha*: no negation row"
+            if not ctx.cells(base) or not all(ctx.complete(p) for p, _ in mine):
+                section["targets"][t] = entry
+                continue
+            rows = {r.edit: r for r in summarize(cells, thresholds=ctx.thresholds, n_bootstrap=1).rows}
+            b_sr = {s: ctx.sr(base, s) for s in ctx.skills}
+            b_ctrl = control_metrics(b_sr, b_sr, [s for s in ctx.skills if s != t])
+            entry["rows"].append({"label": "baseline", "method": "no-edit", "steps": None, "data": None,
+                                  "gradient_steps": None, "target": counts(ctx, base, t),
+                                  "raw_mean_control": b_ctrl.raw_mean_control,
+                                  "normalized_retention": b_ctrl.normalized_retention,
+                                  "worst_control": b_ctrl.worst_control, "worst_control_task": b_ctrl.worst_control_task,
+                                  "regime": None, "controls": {s: counts(ctx, base, s) for s in ctx.skills if s != t}})
+            for p, cost in mine:
+                r = rows[p.label]
+                entry["rows"].append({"label": p.label, **cost, "condition_id": ctx.condition(p).condition_id,
+                                      "target": counts(ctx, p, t), "raw_mean_control": r.raw_mean_control,
+                                      "normalized_retention": r.normalized_retention,
+                                      "worst_control": r.worst_control, "worst_control_task": r.worst_control_task,
+                                      "regime": r.regime,
+                                      "controls": {s: counts(ctx, p, s) for s in ctx.skills if s != t}})
+            section["targets"][t] = entry
+        return {"e1": section}
+
+    @classmethod
+    def report_sections(cls, summary) -> list:
+        section = summary.section("e1")
+        if section is None:
+            return []
+        from tvaudit.report.sections import Section
+
+        text = (f"Removal baselines on a matched panel (the paper's E1): each method starts from theta_goal; every "
+                f"condition is rolled out on the same held-out init indices {_span(section['init_indices'])}, target and "
+                f"every control, beside negation at alpha* and the no-edit baseline. Targets: "
+                f"{'as the plan lists them' if section['target_rule'] == 'plan' else section['target_rule']}. "
+                f"Training rule: {_rule_text(section['rule'])}. Normalized retention is the uncapped mean of "
+                "per-control ratios to the no-edit SR; removal-time cost is what the removal itself needs (the "
+                "expert bank behind negation is trained upstream). " + section.get("note", ""))
+        out = [Section("Removal baselines (E1, matched panel)", text.strip())]
+        for t, entry in section["targets"].items():
+            rows = entry["rows"]
+            if not rows:
+                note = entry.get("note", "its conditions are not all rolled out yet")
+                out.append(Section(f"E1 target {t}", note))
+                continue
+            figures = tuple(f for f in (_frontier(t, rows, summary.thresholds), _dose(t, rows)) if f is not None)
+            out.append(Section(f"E1 target {t}", entry.get("note", ""),
+                               (("Panel A: per-control successes x/n", _panel_a(rows)),
+                                ("Panel B: per-method aggregates and removal-time cost", _panel_b(rows))),
+                               figures))
+        return out
+
+
+def _span(indices: list[int]) -> str:
+    return f"{indices[0]}-{indices[-1]}" if indices else "none"
+
+
+def _rule_text(rule: dict) -> str:
+    return (f"AdamW, lr {rule['lr']:g} (constant), weight decay {rule['weight_decay']:g}, {rule['batch_size']} rows per "
+            f"data term and step, gradient-norm clip {rule['grad_clip']}, NegGrad+ beta {rule['beta']:g}, seed "
+            f"{rule['seed']}")
+
+
+def _xn(c: dict) -> str:
+    return "—" if not c["trials"] else f"{c['successes']}/{c['trials']}"
+
+
+def _pct(x) -> str:
+    return "—" if x is None else f"{x:.1f}"
+
+
+def _panel_a(rows: list[dict]):
+    controls = list(rows[0]["controls"])
+    return ["Method", *controls], [[r["label"], *(_xn(r["controls"][c]) for c in controls)] for r in rows]
+
+
+def _panel_b(rows: list[dict]):
+    header = ["Method", "Target x/n", "Target SR % [95% CI]", "Raw mean ctrl %", "Norm. retention %",
+              "Worst ctrl % (task)", "Removal-time data", "Gradient steps", "Wall s", "CPU s"]
+    body = []
+    for r in rows:
+        tc = r["target"]
+        sr = "—" if tc["sr"] is None else f"{tc['sr']:.1f} [{tc['ci'][0]:.1f}, {tc['ci'][1]:.1f}]"
+        worst = "—" if r["worst_control"] is None else f"{r['worst_control']:.1f} ({r['worst_control_task']})"
+        secs = [("—" if r.get(k) is None else f"{r[k]:.1f}") for k in ("wall_s", "cpu_s")]
+        body.append([r["label"], _xn(tc), sr, _pct(r["raw_mean_control"]), _pct(r["normalized_retention"]), worst,
+                     r["data"] or "—", "—" if r["gradient_steps"] is None else str(r["gradient_steps"]), *secs])
+    return header, body
+
+
+def _figure(width: float, height: float):
+    from tvaudit.report.figures import _new_figure
+
+    return _new_figure(width, height, layout="constrained")
+
+
+def _frontier(target: str, rows: list[dict], thresholds):
+    """Removal-time CPU seconds vs raw mean control SR; filled where the target is suppressed."""
+    points = [r for r in rows if r["method"] != "no-edit" and r["raw_mean_control"] is not None]
+    if not points:
+        return None
+    fig = _figure(6.4, 4.4)
+    ax = fig.add_subplot()
+    base = next(r for r in rows if r["method"] == "no-edit")
+    if base["raw_mean_control"] is not None:
+        ax.axhline(base["raw_mean_control"], color="0.5", linestyle=":", linewidth=1, label="no-edit mean control")
+    for r in points:
+        suppressed = r["target"]["sr"] is not None and r["target"]["sr"] <= thresholds.suppressed
+        x = r.get("cpu_s") or 0.0
+        ax.plot(x, r["raw_mean_control"], marker="o", markersize=9, linestyle="none", color="#1f5f8b",
+                markerfacecolor="#1f5f8b" if suppressed else "white", markeredgewidth=2)
+        ax.annotate(f"{r['label']} (target {r['target']['sr']:.0f}%)", (x, r["raw_mean_control"]), xytext=(6, 4),
+                    textcoords="offset points", fontsize=8)
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_xlim(left=-0.3)
+    ax.set_ylim(-5, 105)
+    ax.set_xlabel("removal-time CPU seconds (0: closed-form edit, no data)")
+    ax.set_ylabel("raw mean control SR %")
+    ax.set_title(f"E1 cost-retention frontier, target {target} (filled: target SR <= {thresholds.suppressed:g}%)",
+                 fontsize=9)
+    ax.legend(loc="lower right", fontsize=8, frameon=False)
+    return (f"e1_frontier_{target}", fig, f"E1 cost-retention frontier for {target}")
+
+
+def _dose(target: str, rows: list[dict]):
+    """Target SR and mean control SR over the step budgets of each gradient method."""
+    by_method: dict[str, list[dict]] = {}
+    for r in rows:
+        if r["steps"] is not None:
+            by_method.setdefault(r["method"], []).append(r)
+    if not by_method:
+        return None
+    fig = _figure(6.4, 4.2)
+    ax = fig.add_subplot()
+    colors = dict(zip(by_method, ("#c8553d", "#2a9d8f", "#6a4c93", "#e9c46a", "#264653")))
+    for m, rs in by_method.items():
+        rs = sorted(rs, key=lambda r: r["steps"])
+        xs = [r["steps"] for r in rs]
+        ax.plot(xs, [r["target"]["sr"] for r in rs], marker="v", linestyle="--", color=colors[m], label=f"{m} target")
+        ax.plot(xs, [r["raw_mean_control"] for r in rs], marker="o", color=colors[m], label=f"{m} mean control")
+    for r in rows:
+        if r["method"] == "negation":
+            ax.axhline(r["raw_mean_control"], color="0.3", linewidth=1, label=f"{r['label']} mean control")
+            ax.axhline(r["target"]["sr"], color="0.3", linestyle="--", linewidth=1, label=f"{r['label']} target")
+    ax.set_xscale("log")
+    ax.set_ylim(-5, 105)
+    ax.set_xlabel("gradient steps N")
+    ax.set_ylabel("SR %")
+    ax.set_title(f"E1 dose curves, target {target}", fontsize=9)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
+    return (f"e1_dose_{target}", fig, f"E1 dose curves over the step budget for {target}")
