@@ -6,3 +6,22 @@ import os
 # against the simulators and the other test processes for the same two cores.
 # Set before any test module imports torch; subprocesses inherit it.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_bank_cache(tmp_path_factory):
+    """(cache dir, bank): the tiny embedded bank (BankConfig.tiny()), built once per session into its own
+    cache dir; a test that uses it sets TVAUDIT_CACHE to that dir."""
+    from tvaudit.bank import BankConfig, build_bank
+
+    cache = tmp_path_factory.mktemp("tiny-bank-cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TVAUDIT_CACHE", str(cache))
+    try:
+        bank = build_bank(config=BankConfig.tiny(), workers=1)
+    finally:
+        mp.undo()
+    return cache, bank

@@ -167,11 +167,12 @@ def _start_net(job: Job, bank: Bank):
     return net
 
 
-def _write(bank: Bank, d: Path, n: int, state: dict, label: str) -> str:
-    net = load_net(bank.goal)
-    net.load_state_dict({**net.state_dict(), **state})
-    path = save_checkpoint(net, d / f"step-{n}.safetensors", {"tvaudit.model": label})
-    return cached_file_sha256(path)
+def _write(net, path: Path, state: dict | None = None) -> str:
+    """The checkpoint with its policy config as the only metadata: safetensors writes a metadata map in
+    no fixed order, so a second entry would give the same weights different bytes (and conditions)."""
+    if state is not None:
+        net.load_state_dict({**net.state_dict(), **state})
+    return cached_file_sha256(save_checkpoint(net, path))
 
 
 def train_job(job: Job, log: Callable[[str], None] | None = None) -> dict:
@@ -188,10 +189,9 @@ def train_job(job: Job, log: Callable[[str], None] | None = None) -> dict:
         (n,) = job.budgets
         log(f"retrain oracle for {job.target}: theta_goal's recipe on {len(bank.skills) - 1} skills")
         path = d / f"step-{n}.safetensors"
-        recipe = retrain_goal(bank, job.target, path, log)
-        manifest["recipe"] = recipe
-        manifest["budgets"][str(n)] = {"sha256": cached_file_sha256(path), "wall_s": time.perf_counter() - t0,
-                                       "cpu_s": time.process_time() - c0}
+        manifest["recipe"] = retrain_goal(bank, job.target, path, log)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        manifest["budgets"][str(n)] = {"sha256": _write(load_net(path), path), "wall_s": wall, "cpu_s": cpu}
     else:
         data = {k: v for k, (v, _sha) in _data(job, bank).items()}
         net = _start_net(job, bank)
@@ -205,8 +205,8 @@ def train_job(job: Job, log: Callable[[str], None] | None = None) -> dict:
             out = finetune(model, data["forget"], TrainRule.model_validate_json(job.rule), job.budgets, label)
         manifest["curves"] = out.curves
         for n in job.budgets:
-            manifest["budgets"][str(n)] = {"sha256": _write(bank, d, n, out.states[n], f"{label}@{n}"),
-                                           "wall_s": out.wall_s[n], "cpu_s": out.cpu_s[n]}
+            sha = _write(load_net(bank.goal), d / f"step-{n}.safetensors", out.states[n])
+            manifest["budgets"][str(n)] = {"sha256": sha, "wall_s": out.wall_s[n], "cpu_s": out.cpu_s[n]}
     write_json(d / MANIFEST, manifest)
     return manifest
 

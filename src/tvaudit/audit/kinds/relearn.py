@@ -19,7 +19,7 @@ import re
 from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import Field, field_validator
+from pydantic import AfterValidator, Field, field_validator
 from scipy.stats import binomtest
 
 from tvaudit.audit.kinds import register
@@ -68,7 +68,8 @@ def _check_start(name: str) -> str:
 class RelearnEntry(Entry):
     kind: Literal["relearn"] = "relearn"
     target: str | None = None  # default: the unlearn entry's first target, else the first separation row
-    starts: list[str] = Field(default_factory=lambda: list(DEFAULT_STARTS), min_length=1)
+    starts: list[Annotated[str, AfterValidator(_check_start)]] = Field(default_factory=lambda: list(DEFAULT_STARTS),
+                                                                     min_length=1)
     steps: list[Annotated[int, Field(ge=0, strict=True)]] = Field(default_factory=lambda: list(DEFAULT_STEPS),
                                                                   min_length=1)
     alpha: PositiveAlpha | None = None  # the negated start's alpha (default: the sweep's alpha*)
@@ -78,9 +79,7 @@ class RelearnEntry(Entry):
 
     @field_validator("starts")
     @classmethod
-    def _known_starts(cls, v: list[str]) -> list[str]:
-        for name in v:
-            _check_start(name)
+    def _once(cls, v: list[str]) -> list[str]:
         repeated = sorted({s for s in v if v.count(s) > 1})
         if repeated:
             raise ValueError(f"start {repeated[0]!r} is listed twice")

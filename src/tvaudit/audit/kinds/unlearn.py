@@ -15,9 +15,9 @@ frontier and dose curves.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import Field, field_validator
+from pydantic import AfterValidator, Field, field_validator
 
 from tvaudit.audit.kinds import register
 from tvaudit.audit.kinds.base import (
@@ -40,14 +40,26 @@ from tvaudit.audit.kinds.trained import (
     rule_for,
     train,
 )
+from tvaudit.errors import TvauditError
 from tvaudit.stats import summarize
 from tvaudit.stats.retention import control_metrics
-from tvaudit.training.removal import RemovalRule, get_method, method_names
+from tvaudit.training.removal import RemovalRule, get_method
 
 E1_TABLE = "e1.csv"
 DEFAULT_METHODS = ("neggrad", "neggrad_plus", "graddiff", "retrain")
 DEFAULT_STEPS = (500, 1000, 2000)
 NEGATION_DATA = "none"
+
+
+def _known_method(name: str) -> str:
+    try:
+        get_method(name)
+    except TvauditError as e:
+        raise ValueError(str(e)) from None
+    return name
+
+
+MethodName = Annotated[str, AfterValidator(_known_method)]
 
 
 def _distinct(values: list, what: str) -> list:
@@ -61,7 +73,7 @@ def _distinct(values: list, what: str) -> list:
 class UnlearnEntry(Entry):
     kind: Literal["unlearn"] = "unlearn"
     targets: list[str] | Literal["all"] | None = None  # default: the first separation row of the matrix
-    methods: list[str] = Field(default_factory=lambda: list(DEFAULT_METHODS), min_length=1)
+    methods: list[MethodName] = Field(default_factory=lambda: list(DEFAULT_METHODS), min_length=1)
     steps: list[Trials] = Field(default_factory=lambda: list(DEFAULT_STEPS), min_length=1)  # budgets of one run
     alpha: PositiveAlpha | None = None  # negation's alpha (default: the sweep's alpha* of each target)
     rule: RemovalRule = RemovalRule()
@@ -70,10 +82,7 @@ class UnlearnEntry(Entry):
 
     @field_validator("methods")
     @classmethod
-    def _known(cls, v: list[str]) -> list[str]:
-        for name in v:
-            if name not in method_names():
-                get_method(name)  # raises with the names it knows and a suggestion
+    def _once(cls, v: list[str]) -> list[str]:
         return _distinct(v, "method")
 
     @field_validator("steps")
