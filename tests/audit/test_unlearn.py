@@ -192,3 +192,14 @@ def test_a_killed_run_resumes_without_retraining_or_rolling_out_twice(tiny, tmp_
     for (cid, *_rest) in resumed:
         by_cid[cid] += 1
     assert len(resumed) == sum(by_cid.values())
+
+
+def test_the_demo_runs_e1_at_2000_steps_and_the_relearning_probe_on_the_default_target():
+    from tvaudit.cli.audit_cmd import demo_plan
+
+    plan = demo_plan(False)
+    e1, relearn = plan.first("unlearn"), plan.first("relearn")
+    assert e1.targets is None and e1.steps == [2000] and e1.methods == ["neggrad", "neggrad_plus", "graddiff", "retrain"]
+    assert relearn.target is None and relearn.starts == ["negated", "base", "goal"]
+    assert relearn.steps == [0, 250, 500, 1000, 2000]
+    assert [e.kind for e in plan.entries[:3]] == ["matrix", "sweep", "heldout"]  # the rest of the demo as it was

@@ -39,6 +39,7 @@ from tvaudit.provenance import (
     json_sha256,
     package_versions,
 )
+from tvaudit.rollout.executors import _exit_with
 from tvaudit.training.demos import load_demos
 from tvaudit.training.removal import (
     DemoSet,
@@ -225,12 +226,17 @@ def ensure(jobs: Sequence[Job], workers: int | None = None, log: Callable[[str],
     todo = [j for j in dict.fromkeys(jobs) if lookup(j) is None]
     todo.sort(key=lambda j: j.kind != "retrain")  # the longest first, so the others fill the other cores
     workers = min(len(todo), workers or os.cpu_count() or 1)
+    if todo:
+        names = ", ".join(f"{j.kind} {j.name} on {j.target}" for j in todo)
+        log(f"training {len(todo)} checkpoint run(s) on {max(workers, 1)} process(es), cached for later runs: {names}")
     if workers <= 1:
         for job in todo:
             train_job(job, log)
     elif todo:
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        # a worker exits when its driver is gone (killed with -9), as a rollout pool worker does
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_exit_with,
+                                 initargs=(os.getpid(),)) as pool:
             for lines in pool.map(_in_worker, [canonical_json(asdict(j)) for j in todo]):
                 for line in lines:
                     log(line)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from pathlib import Path
@@ -23,10 +24,12 @@ RunDirOpt = Annotated[Optional[Path], typer.Option("--run-dir", help="Run direct
 
 
 def demo_plan(quick: bool):
-    """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out."""
+    """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out, then the
+    removal baselines on the first separation row (E1, at N = 2000) and the relearning probe on it."""
     from tvaudit.audit.plan import parse_plan
 
-    entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"}]
+    entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"},
+               {"kind": "unlearn", "steps": [2000]}, {"kind": "relearn"}]
     if quick:
         return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "tiny"}, "trials": 3,
                            "heldout_trials": 3, "entries": [{"kind": "matrix"},
@@ -62,6 +65,15 @@ class _Bar:
         self.progress.stop()
 
 
+class _ConsoleLog(logging.Handler):
+    def __init__(self, console: Console):
+        super().__init__()
+        self.console = console
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.console.print(f"[dim]{escape(record.getMessage())}[/]", highlight=False)
+
+
 def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str | None,
          threads: int | None = None) -> None:
     from tvaudit.audit.runner import Audit
@@ -70,6 +82,9 @@ def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str |
     console = Console()
     t0 = time.perf_counter()
     console.print(f"[bold]audit[/] {plan.name} -> {run_dir}", highlight=False)
+    trained = _ConsoleLog(console)  # what the removal / relearning kinds train, as they train it
+    logging.getLogger("tvaudit.training").addHandler(trained)
+    logging.getLogger("tvaudit.training").setLevel(logging.INFO)
     try:
         with _Bar(console) as bar:
             summary = Audit(plan, run_dir, executor, workers, address, on_progress=bar, torch_threads=threads,
@@ -82,6 +97,8 @@ def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str |
         console.print(f"\n[yellow]interrupted[/]: {n} episodes are stored in {run_dir / 'store.sqlite'}; "
                       f"continue with `tvaudit resume {run_dir}`", highlight=False)
         sys.exit(130)
+    finally:
+        logging.getLogger("tvaudit.training").removeHandler(trained)
     _print_final(summary, console)
     console.print(f"done in {time.perf_counter() - t0:.0f} s; report: {run_dir / 'index.html'}", highlight=False)
 
@@ -98,6 +115,16 @@ def _print_final(summary, console: Console) -> None:
         console.print(f"[bold]held-out[/] {r.edit}: target {r.target_sr:.0f}%, normalized control retention "
                       f"{'n/a' if cr is None else f'{cr:.0f}%'}, worst control {r.worst_control:.0f}%",
                       highlight=False)
+    for target, entry in ((summary.section("e1") or {}).get("targets") or {}).items():
+        for r in entry["rows"][1:]:
+            cr = r["normalized_retention"]
+            ctrl = r["raw_mean_control"]
+            console.print(f"[bold]E1[/] {target} {r['label']}: target {r['target']['successes']}/{r['target']['trials']}, "
+                          f"mean control {'n/a' if ctrl is None else f'{ctrl:.0f}%'}, normalized retention "
+                          f"{'n/a' if cr is None else f'{cr:.0f}%'} ({r['data']})", highlight=False)
+    for start, entry in ((summary.section("relearn") or {}).get("starts") or {}).items():
+        curve = ", ".join(f"k={c['k']} {c['successes']}/{c['trials']}" for c in entry["curve"])
+        console.print(f"[bold]relearn[/] {summary.section('relearn')['target']} from {start}: {curve}", highlight=False)
     if summary.errors:
         console.print(f"[yellow]{len(summary.errors)} episodes errored twice[/] (env/physics exceptions, non-finite "
                       "actions; excluded from trials, listed under `errors` in summary.json)", highlight=False)
@@ -115,7 +142,8 @@ def demo(
                                                            "small: 1 is fastest).")] = 1,
 ) -> None:
     """From nothing: build (or reuse) the embedded mt10 bank, run the baseline, the negation matrix, the alpha
-    sweep, alpha* and its held-out validation, and write the report. Rerunning resumes."""
+    sweep, alpha* and its held-out validation, the removal baselines (E1) and the relearning probe on the first
+    separation row, and write the report. Rerunning resumes (trained checkpoints are cached)."""
     from tvaudit.paths import cache_dir
 
     run_dir = run_dir or cache_dir() / "runs" / ("demo-quick" if quick else "demo")

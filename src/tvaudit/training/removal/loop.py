@@ -54,7 +54,8 @@ def run(model: LossModel, make_step: MakeStep, budgets: Sequence[int], rule: Tra
     out = Trained()
     running: dict[str, list[float]] = {}
     with torch_threads(1):
-        opt = torch.optim.AdamW(params, lr=rule.lr, weight_decay=rule.weight_decay, foreach=True)
+        # fused: one kernel per step on CPU, about 3x faster than foreach for the embedded policy
+        opt = torch.optim.AdamW(params, lr=rule.lr, weight_decay=rule.weight_decay, fused=True)
         g = torch.Generator().manual_seed(rule.seed)
         step_loss = make_step(g)
         t0, c0 = time.perf_counter(), time.process_time()
