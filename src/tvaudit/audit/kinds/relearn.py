@@ -39,6 +39,7 @@ from tvaudit.audit.kinds.trained import (
 )
 from tvaudit.bank.removal import Job
 from tvaudit.provenance import canonical_json
+from tvaudit.report.figures import _new_figure
 from tvaudit.stats import summarize
 from tvaudit.training.removal import RemovalRule, TrainRule, get_method, method_names
 
@@ -288,8 +289,6 @@ def _controls_table(section: dict):
 
 
 def _recovery(section: dict):
-    from tvaudit.report.figures import _new_figure
-
     fig = _new_figure(6.2, 4.2, layout="constrained")
     ax = fig.add_subplot()
     for n, s in section["starts"].items():
@@ -300,7 +299,7 @@ def _recovery(section: dict):
         line, = ax.plot(xs, [c["sr"] for c in pts], marker="o", label=n)
         ax.fill_between(xs, [c["ci"][0] for c in pts], [c["ci"][1] for c in pts], color=line.get_color(), alpha=0.15)
     ax.axhline(RECOVERED, color="0.5", linestyle=":", linewidth=1)
-    ax.set_xscale("symlog", linthresh=100)
+    ax.set_xticks(section["steps"], [str(k) for k in section["steps"]])
     ax.set_ylim(-5, 105)
     ax.set_xlabel("fine-tuning steps k on the target's demonstrations")
     ax.set_ylabel(f"target SR % ({section['target']}), Wilson 95% band")

@@ -41,6 +41,7 @@ from tvaudit.audit.kinds.trained import (
     train,
 )
 from tvaudit.errors import TvauditError
+from tvaudit.report.figures import _label_points, _new_figure
 from tvaudit.stats import summarize
 from tvaudit.stats.retention import control_metrics
 from tvaudit.training.removal import RemovalRule, get_method
@@ -258,14 +259,17 @@ def _panel_b(rows: list[dict]):
 
 
 def _figure(width: float, height: float):
-    from tvaudit.report.figures import _new_figure
-
     return _new_figure(width, height, layout="constrained")
 
 
 def _frontier(target: str, rows: list[dict], thresholds):
-    """Removal-time CPU seconds vs raw mean control SR; filled where the target is suppressed."""
-    points = [r for r in rows if r["method"] != "no-edit" and r["raw_mean_control"] is not None]
+    """Removal-time CPU seconds vs raw mean control SR, each method at its largest budget (the dose curves
+    show the others); filled where the target is suppressed."""
+    last: dict[str, dict] = {}
+    for r in rows:
+        if r["method"] != "no-edit" and r["raw_mean_control"] is not None:
+            last[r["method"]] = r  # rows come in budget order
+    points = list(last.values())
     if not points:
         return None
     fig = _figure(6.4, 4.4)
@@ -273,21 +277,22 @@ def _frontier(target: str, rows: list[dict], thresholds):
     base = next(r for r in rows if r["method"] == "no-edit")
     if base["raw_mean_control"] is not None:
         ax.axhline(base["raw_mean_control"], color="0.5", linestyle=":", linewidth=1, label="no-edit mean control")
+    labels = []
     for r in points:
         suppressed = r["target"]["sr"] is not None and r["target"]["sr"] <= thresholds.suppressed
         x = r.get("cpu_s") or 0.0
         ax.plot(x, r["raw_mean_control"], marker="o", markersize=9, linestyle="none", color="#1f5f8b",
                 markerfacecolor="#1f5f8b" if suppressed else "white", markeredgewidth=2)
-        ax.annotate(f"{r['label']} (target {r['target']['sr']:.0f}%)", (x, r["raw_mean_control"]), xytext=(6, 4),
-                    textcoords="offset points", fontsize=8)
+        labels.append((x, r["raw_mean_control"], f"{r['label']} (target {r['target']['sr']:.0f}%)"))
+    _label_points(ax, labels, fontsize=8)
     ax.set_xscale("symlog", linthresh=1.0)
-    ax.set_xlim(left=-0.3)
-    ax.set_ylim(-5, 105)
+    ax.set_xlim(-0.3, max(10.0, max(x for x, _, _ in labels)) * 8)  # room for the labels on the right
+    ax.set_ylim(-5, 110)
     ax.set_xlabel("removal-time CPU seconds (0: closed-form edit, no data)")
     ax.set_ylabel("raw mean control SR %")
     ax.set_title(f"E1 cost-retention frontier, target {target} (filled: target SR <= {thresholds.suppressed:g}%)",
                  fontsize=9)
-    ax.legend(loc="lower right", fontsize=8, frameon=False)
+    ax.legend(loc="upper center", fontsize=8, frameon=False)
     return (f"e1_frontier_{target}", fig, f"E1 cost-retention frontier for {target}")
 
 
@@ -311,7 +316,10 @@ def _dose(target: str, rows: list[dict]):
         if r["method"] == "negation":
             ax.axhline(r["raw_mean_control"], color="0.3", linewidth=1, label=f"{r['label']} mean control")
             ax.axhline(r["target"]["sr"], color="0.3", linestyle="--", linewidth=1, label=f"{r['label']} target")
+    budgets = sorted({r["steps"] for rs in by_method.values() for r in rs})
     ax.set_xscale("log")
+    ax.set_xticks(budgets, [str(n) for n in budgets])
+    ax.minorticks_off()
     ax.set_ylim(-5, 105)
     ax.set_xlabel("gradient steps N")
     ax.set_ylabel("SR %")
