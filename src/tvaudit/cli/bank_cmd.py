@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -11,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.errors import TvauditError
+from tvaudit.files import write_json
 
 bank_app = typer.Typer(help="Build, evaluate and inspect the embedded Meta-World model bank.", no_args_is_help=True)
 
@@ -85,7 +85,7 @@ def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "mu
     table.add_row("[bold]mean[/]", *means)
     console.print(table)
     if json_out is not None:
-        json_out.write_text(json.dumps([{**r.__dict__, "rate": r.rate} for r in rows], indent=1))
+        write_json(json_out, [{**r.__dict__, "rate": r.rate} for r in rows])
 
 
 def info(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", tiny: TinyOpt = False,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -11,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.errors import TvauditError
+from tvaudit.files import write_json
 
 _console = Console()
 
@@ -145,7 +145,7 @@ def reversibility_cmd(
         table.add_row(d, f"{r['max_abs_diff']:.3g}", str(r["n_changed"]), str(r["n_weights"]), f"{r['frac_changed']:.3g}")
     _console.print(table)
     if json_out is not None:
-        json_out.write_text(json.dumps(res, indent=2) + "\n")
+        write_json(json_out, res, indent=2)
         _console.print(f"wrote {json_out}", highlight=False)
 
 

@@ -7,7 +7,6 @@ Memory: the N tensors of one key at a time (float32), plus chunked float64 block
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -15,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from tvaudit.errors import TvauditError
+from tvaudit.files import write_json
 from tvaudit.vectors.gram import accumulate_gram
 from tvaudit.weights.source import TensorSource
 
@@ -36,7 +36,7 @@ class Geometry:
 
     def write_json(self, path: str | Path) -> Path:
         path = Path(path)
-        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        write_json(path, self.to_dict(), indent=2)
         return path
 
     def off_diagonal_mean(self) -> float | None:
