@@ -5,25 +5,33 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
 ExecutorOpt = Annotated[str, typer.Option("--executor", help="Where episodes run: local, process or ray.")]
-WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Worker processes / Ray actors (process: one "
+WorkersOpt = Annotated[int | None, typer.Option("--workers", help="Worker processes / Ray actors (process: one "
                                                                     "per CPU, ray: one per cluster CPU).")]
-AddressOpt = Annotated[Optional[str], typer.Option("--address", help="Ray cluster to join (e.g. auto); default: "
+AddressOpt = Annotated[str | None, typer.Option("--address", help="Ray cluster to join (e.g. auto); default: "
                                                                      "a local Ray.")]
-ThreadsOpt = Annotated[Optional[int], typer.Option("--threads", help="torch threads per rollout worker while it "
+ThreadsOpt = Annotated[int | None, typer.Option("--threads", help="torch threads per rollout worker while it "
                                                                    "runs episodes (default: torch's own).")]
-RunDirOpt = Annotated[Optional[Path], typer.Option("--run-dir", help="Run directory (store, tables, report).")]
+RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Run directory (store, tables, report).")]
 
 
 def demo_plan(quick: bool):
     """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out."""
+    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.plan import parse_plan
 
     entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"}]
@@ -64,16 +72,22 @@ class _Bar:
 
 def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str | None,
          threads: int | None = None) -> None:
-    from tvaudit.audit.runner import Audit
+    from tvaudit.audit.runner import Audit, report_run
+    from tvaudit.cli.diagnose_cmd import run_diagnostics
+    from tvaudit.diagnostics.run import check_before_audit, plan_probes
     from tvaudit.rollout.store import ResultsStore
 
     console = Console()
     t0 = time.perf_counter()
     console.print(f"[bold]audit[/] {plan.name} -> {run_dir}", highlight=False)
+    log = lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False)
+    diagnosed = bool(plan_probes(plan))
+    if diagnosed:
+        check_before_audit(plan, log)  # a bad layer or component fails before any rollout
     try:
         with _Bar(console) as bar:
             summary = Audit(plan, run_dir, executor, workers, address, on_progress=bar, torch_threads=threads,
-                            log=lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False)).run()
+                            report=not diagnosed, log=log).run()
     except KeyboardInterrupt:
         n = 0
         if (run_dir / "store.sqlite").exists():
@@ -82,6 +96,14 @@ def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str |
         console.print(f"\n[yellow]interrupted[/]: {n} episodes are stored in {run_dir / 'store.sqlite'}; "
                       f"continue with `tvaudit resume {run_dir}`", highlight=False)
         sys.exit(130)
+    if diagnosed:
+        try:
+            run_diagnostics(run_dir, console, defaults=False)
+        except KeyboardInterrupt:
+            console.print(f"\n[yellow]interrupted[/] in the diagnostics (finished probes are stored); continue "
+                          f"with `tvaudit diagnose {run_dir}`", highlight=False)
+            sys.exit(130)
+        report_run(run_dir)
     _print_final(summary, console)
     console.print(f"done in {time.perf_counter() - t0:.0f} s; report: {run_dir / 'index.html'}", highlight=False)
 
@@ -107,7 +129,7 @@ def demo(
     run_dir: RunDirOpt = None,
     quick: Annotated[bool, typer.Option("--quick", help="Tiny bank, two skills, 3 trials per cell (about a minute).")]
     = False,
-    executor: Annotated[Optional[str], typer.Option(
+    executor: Annotated[str | None, typer.Option(
         "--executor", help="Where episodes run: local, process or ray (default: process, one worker per CPU; "
                            "local with --quick).")] = None,
     workers: WorkersOpt = None,
@@ -133,6 +155,7 @@ def audit(
     threads: ThreadsOpt = None,
 ) -> None:
     """Run an audit plan; a run directory that already holds this plan is resumed."""
+    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.plan import load_plan
     from tvaudit.paths import cache_dir
 
@@ -148,6 +171,7 @@ def resume(
     threads: ThreadsOpt = None,
 ) -> None:
     """Finish an interrupted run: roll out only the episodes its store lacks, then rewrite the outputs."""
+    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.runner import stored_plan
 
     _run(stored_plan(run_dir), run_dir, executor, workers, address, threads)
@@ -155,6 +179,7 @@ def resume(
 
 def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json.")]) -> None:
     """Rewrite report.md, figures and index.html of a run directory (no rollouts)."""
+    import tvaudit.diagnostics  # noqa: F401  (its entry kinds render the diagnostics sections)
     from tvaudit.audit.runner import report_run
 
     Console().print(f"report: {report_run(run_dir)}", highlight=False)
