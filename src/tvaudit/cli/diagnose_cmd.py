@@ -57,7 +57,8 @@ def diagnose(
     doc = run_diagnostics(run_dir, console, defaults=True, force=force)
     stored = [p for p, how in doc["run"]["probes"].items() if how == "stored"]
     note = f" ({', '.join(stored)} read back from the store)" if stored else ""
-    console.print(f"diagnostics: {run_dir / 'diagnostics.json'}{note}; report: {report_run(run_dir)}", highlight=False)
+    console.print(f"diagnostics: {run_dir / 'diagnostics.json'}{note}; report: {report_run(run_dir)}", highlight=False,
+                  soft_wrap=True)
 
 
 def register(app: typer.Typer) -> None:
