@@ -20,6 +20,8 @@ BELOW = {
     "stats": set(),  # reads cells only
     "report": {"stats"},  # reads summaries only
     "audit": {"weights", "vectors", "policies", "envs", "rollout", "training", "bank", "stats", "report"},
+    "diagnostics": {"weights", "vectors", "policies", "envs", "rollout", "training", "bank", "stats", "report",
+                    "audit"},  # reads a run directory's plan and store
 }
 
 

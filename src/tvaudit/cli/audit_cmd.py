@@ -29,12 +29,22 @@ ThreadsOpt = Annotated[int | None, typer.Option("--threads", help="torch threads
 RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Run directory (store, tables, report).")]
 
 
+# The demo's diagnostics (issue 13): every probe with its defaults, and five edit paths restricted to the VLM
+# weights as in the paper's path figure (their conditions are then not the sweep's, so cells.csv, sweep.csv and
+# heldout.csv keep their bytes), on 4 beta points and 10 init indices per point: 600 more episodes.
+DEMO_DIAGNOSTICS = [{"kind": k} for k in ("alignment", "calibration", "cka", "sharpness", "interference",
+                                          "action_agreement", "energy")] + [
+    {"kind": "path", "components": ["vlm"], "betas": [0.0, 0.5, 1.0, 1.5], "trials": 10}]
+
+
 def demo_plan(quick: bool):
-    """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out."""
+    """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out, and the
+    diagnostics (the quick demo leaves them out)."""
     import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.plan import parse_plan
 
-    entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"}]
+    entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"},
+               *DEMO_DIAGNOSTICS]
     if quick:
         return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "tiny"}, "trials": 3,
                            "heldout_trials": 3, "entries": [{"kind": "matrix"},
