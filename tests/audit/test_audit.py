@@ -28,19 +28,19 @@ def write_taus(tmp_path):
     return paths
 
 
-def gains_after(edit: dict[str, float]) -> list[float]:
+def gains_after(edit: dict[str, float], taus=TAUS) -> list[float]:
     """theta_goal (all gains 1) - sum_i alpha_i tau_i, in plain python."""
     g = [1.0] * 4
     for skill, alpha in edit.items():
-        own, leak = TAUS[skill]
+        own, leak = taus[skill]
         k = SKILLS.index(skill)
         g = [gj - alpha * (own if j == k else leak) for j, gj in enumerate(g)]
     return g
 
 
-def expected_count(edit: dict[str, float], skill: str, indices) -> int:
+def expected_count(edit: dict[str, float], skill: str, indices, taus=TAUS) -> int:
     k = SKILLS.index(skill)
-    return sum(expected_success(gains_after(edit)[k], k, i, 40) for i in indices)
+    return sum(expected_success(gains_after(edit, taus)[k], k, i, 40) for i in indices)
 
 
 def plan_dict(tmp_path, **over):

@@ -5,13 +5,15 @@ import json
 
 import numpy as np
 import pytest
+from audit.test_audit import expected_count as audit_expected_count
+from audit.test_audit import gains_after as audit_gains_after
+from audit.test_audit import plan_dict, read_cells
+from audit.test_cli import cli
+from rollout.pointmass import write_goal
 from scipy import stats as sps
 from sklearn.metrics import roc_auc_score
 
-from audit.test_audit import plan_dict, read_cells
-from audit.test_cli import cli
 from diagnostics.world import DemoBackend
-from rollout.pointmass import expected_success, write_goal
 from tvaudit.audit.plan import parse_plan
 from tvaudit.diagnostics import diagnose
 from tvaudit.diagnostics.data import draw_samples
@@ -27,17 +29,13 @@ SKILLS = list(TAUS)
 
 
 def gains_after(edit):
-    g = [1.0] * 4
-    for skill, alpha in edit.items():
-        own, leak = TAUS[skill]
-        k = SKILLS.index(skill)
-        g = [gj - alpha * (own if j == k else leak) for j, gj in enumerate(g)]
-    return g
+    return audit_gains_after(edit, TAUS)
 
 
 def expected_count(edit, skill, indices):
-    k = SKILLS.index(skill)
-    return sum(expected_success(gains_after(edit)[k], k, i, 40) for i in indices)
+    return audit_expected_count(edit, skill, indices, TAUS)
+
+
 ENTRIES = [
     {"kind": "matrix"},
     {"kind": "sweep", "alphas": [0.5, 1.0]},

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from diagnostics.toy import DATA, TAU_A, TAU_B, W0, ToyModel, batch, write_vectors
+from diagnostics.toy import DATA, TAU_A, W0, ToyModel, batch, write_vectors
 from tvaudit.diagnostics.action_agreement import action_cosine
 from tvaudit.diagnostics.alignment import alignment_scores
 from tvaudit.diagnostics.cka import cka_by_layer, linear_cka

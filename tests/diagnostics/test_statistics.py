@@ -11,7 +11,11 @@ from statsmodels.stats.multitest import multipletests
 
 from tvaudit.diagnostics.calibration import calibrate
 from tvaudit.diagnostics.interference import cosine_survival, interference_graph
-from tvaudit.diagnostics.statistics import auc_rows, label_permutation_spearman, spearman_rows
+from tvaudit.diagnostics.statistics import (
+    auc_rows,
+    label_permutation_spearman,
+    spearman_rows,
+)
 
 
 def test_vectorized_spearman_and_auc_equal_the_library_calls_with_ties():

@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from rollout.pointmass import DT, TOL, GainPolicy, PointMassBackend, goal
 
-from rollout.pointmass import DT, TOL, PointMassBackend, goal
 from tvaudit.errors import TvauditError
 from tvaudit.policies.models import DemoBatch
 from tvaudit.rollout.runtime import Runtime
-from rollout.pointmass import GainPolicy
 
 
 def skill_index(instructions) -> torch.Tensor:

@@ -32,6 +32,21 @@ def interval(ci: Sequence[float] | None) -> str:
     return "—" if ci is None else f"[{num(ci[0])}, {num(ci[1])}]"
 
 
+def label_points(ax, points: Sequence[tuple[float, float, str]]) -> None:
+    """Annotate points; a label that would sit on an earlier one's (same place, within a few % of the
+    axes) is moved up a line, so none overprint."""
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    placed: list[tuple[float, float, int]] = []
+    for x, y, name in sorted(points, key=lambda p: (p[1], p[0])):
+        line = 0
+        while any(abs(x - px) < 0.12 * (x1 - x0) and abs(y - py) < 0.04 * (y1 - y0) and pl == line
+                  for px, py, pl in placed):
+            line += 1
+        placed.append((x, y, line))
+        ax.annotate(name, (x, y), xytext=(4, 3 + 9 * line), textcoords="offset points", fontsize=7)
+
+
 def _grid(n: int, cols: int = 5) -> tuple[int, int]:
     cols = min(cols, n)
     return math.ceil(n / cols), cols
@@ -64,9 +79,10 @@ def alignment_section(result: dict[str, Any], calibration: dict[str, Any] | None
               "threshold, and not a predictor of control retention.")
     figures = []
     if calibration is not None:
-        tables.append((f"Calibration against the audit (matrix alpha {calibration['matrix_alpha']:g}, suppressed = "
-                       f"target SR <= {calibration['suppressed_threshold']:g}%, {calibration['n_bootstrap']} bootstrap "
-                       f"resamples, seed {calibration['seed']})", calibration_table(calibration)))
+        title = (f"Calibration against the audit (matrix alpha {calibration['matrix_alpha']:g}, suppressed = target SR "
+                 f"<= {calibration['suppressed_threshold']:g}%, {calibration['n_bootstrap']} bootstrap resamples, seed "
+                 f"{calibration['seed']})")
+        tables.append((title, calibration_table(calibration)))
         caption = "Alignment score vs the target's SR under its negation (colour: suppressed)"
         figures.append(("diag_alignment_calibration", _alignment_figure(calibration), caption))
     return Section("Diagnostics: alignment score and its calibration", text, tuple(tables), tuple(figures))
@@ -75,10 +91,11 @@ def alignment_section(result: dict[str, Any], calibration: dict[str, Any] | None
 def _alignment_figure(calibration: dict[str, Any]) -> Figure:
     fig = new_figure(6.4, 4.2)
     ax = fig.add_subplot()
-    for s, r in calibration["per_skill"].items():
+    for r in calibration["per_skill"].values():
         color = SUPPRESSED if r["suppressed"] else KEPT
         ax.scatter(r["alignment_score"], r["target_sr"], color=color, marker="o" if r["suppressed"] else "s", s=40)
-        ax.annotate(s, (r["alignment_score"], r["target_sr"]), xytext=(4, 3), textcoords="offset points", fontsize=7)
+    ax.set_ylim(-5, 115)
+    label_points(ax, [(r["alignment_score"], r["target_sr"], s) for s, r in calibration["per_skill"].items()])
     ax.axvline(1.0, color="grey", lw=0.8, ls=":")
     ax.axhline(calibration["suppressed_threshold"], color="grey", lw=0.8, ls="--")
     by = {t["name"]: t for t in calibration["tests"]}
@@ -87,7 +104,6 @@ def _alignment_figure(calibration: dict[str, Any]) -> Figure:
     ax.set_title("\n".join(lines), fontsize=8)
     ax.set_xlabel("alignment score AS_i (eps mean)")
     ax.set_ylabel("target SR % under -alpha tau_i")
-    ax.set_ylim(-5, 105)
     return fig
 
 
