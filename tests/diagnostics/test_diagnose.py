@@ -15,6 +15,7 @@ from sklearn.metrics import roc_auc_score
 
 from diagnostics.world import DemoBackend
 from tvaudit.audit.plan import parse_plan
+from tvaudit.audit.runner import Audit
 from tvaudit.diagnostics import diagnose
 from tvaudit.diagnostics.data import draw_samples
 from tvaudit.diagnostics.run import check_before_audit
@@ -184,6 +185,17 @@ def test_a_policy_without_a_model_is_refused_with_what_to_implement(tmp_path):
     d["runtime"]["factory"] = "diagnostics.world:no_model_runtime"
     with pytest.raises(TvauditError, match=r"GainPolicy has no model\(\); implement .*HiddenStateModel and LossModel"):
         check_before_audit(parse_plan(d))
+    # a path entry alone is audited without a model (a served policy's paths): only its loss is left out
+    d["entries"] = [{"kind": "path", "pairs": [["s0", "s3"]], "betas": [0, 1.0], "trials": 2}]
+    plan = parse_plan(d)
+    assert check_before_audit(plan) is False
+    run = tmp_path / "run"
+    Audit(plan, run).run()
+    assert read_cells(run / "paths.csv")[("path_neg_s0@b1", "s3")][1] == 2
+    with pytest.raises(TvauditError, match=r"nothing to diagnose .* has no model\(\)"):
+        diagnose(run, defaults=False)
+    with pytest.raises(TvauditError, match=r"GainPolicy has no model\(\)"):  # the default probes need it too
+        diagnose(run)
 
 
 @pytest.mark.slow

@@ -84,16 +84,15 @@ def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str |
          threads: int | None = None) -> None:
     from tvaudit.audit.runner import Audit, report_run
     from tvaudit.cli.diagnose_cmd import run_diagnostics
-    from tvaudit.diagnostics.run import check_before_audit, plan_probes
+    from tvaudit.diagnostics.run import check_before_audit
     from tvaudit.rollout.store import ResultsStore
 
     console = Console()
     t0 = time.perf_counter()
     console.print(f"[bold]audit[/] {plan.name} -> {run_dir}", highlight=False)
     log = lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False)
-    diagnosed = bool(plan_probes(plan))
-    if diagnosed:
-        check_before_audit(plan, log)  # a bad layer or component fails before any rollout
+    # a bad layer or component fails before any rollout
+    diagnosed = check_before_audit(plan, log)
     try:
         with _Bar(console) as bar:
             summary = Audit(plan, run_dir, executor, workers, address, on_progress=bar, torch_threads=threads,

@@ -70,6 +70,14 @@ def plan_probes(plan, defaults: bool = False) -> list:
     return sorted(found, key=lambda p: ORDER.index(p.kind))
 
 
+def runnable(probes: Sequence, policy: Any) -> list:
+    """The probes this policy allows: without a model() the paths' loss is left out (their rollouts need
+    none, so a served policy's paths are still audited); every other probe needs it (and says so)."""
+    if callable(getattr(policy, "model", None)):
+        return list(probes)
+    return [p for p in probes if not isinstance(p, PathLoss)]
+
+
 def open_inputs(plan, sources, runtime, skills: Sequence[str]) -> Inputs:
     bank = open_bank(plan.suite, plan.bank.config, plan.bank.head, build=False).config if plan.bank else None
     policy = runtime.policy
@@ -184,6 +192,10 @@ class Diagnose:
         if not probes:
             raise TvauditError(f"the plan of {self.run_dir} has no diagnostic entry")
         runtime = ctx.sources.runtime.build()
+        probes = runnable(probes, runtime.policy)
+        if not probes:
+            raise TvauditError(f"nothing to diagnose in {self.run_dir}: the policy {type(runtime.policy).__name__} "
+                               "has no model(), which the loss along its edit paths needs")
         if runtime.identity != ctx.bind.identity:
             raise TvauditError(f"{self.run_dir} audited the policy {ctx.bind.identity}, but the plan's sources now give "
                                f"{runtime.identity}: diagnostics would describe another model")
@@ -250,21 +262,24 @@ def diagnose(run_dir: str | Path, **kw: Any) -> dict[str, Any]:
     return Diagnose(run_dir, **kw).run()
 
 
-def check_before_audit(plan, log: Callable[[str], None] | None = None) -> None:
+def check_before_audit(plan, log: Callable[[str], None] | None = None) -> bool:
     """What the plan's diagnostics need, checked before any rollout: the policy's model, the layers
-    and components the entries name, and every skill's demonstrations."""
+    and components the entries name, and every skill's demonstrations. Whether any will run."""
     from tvaudit.audit.runner import validate
     from tvaudit.audit.sources import resolve_sources
 
-    probes = plan_probes(plan)
-    if not probes:
-        return
+    if not plan_probes(plan):
+        return False
     src = resolve_sources(plan, log)
     runtime = src.runtime.build()
     try:
+        probes = runnable(plan_probes(plan), runtime.policy)
+        if not probes:
+            return False
         inputs = open_inputs(plan, src, runtime, validate(plan, src, runtime))
         check_probes(probes, inputs, lambda p: plan.entry_where(getattr(p, "entry", p)))
         for settings in {p.data_settings() for p in probes} - {None}:
             inputs.samples(*settings)
+        return True
     finally:
         runtime.policy.close()
