@@ -1,23 +1,30 @@
-"""LeRobot pi0.5 / SmolVLA policy dirs behind the tvaudit Policy interface, for LIBERO.
+"""LeRobot pi0 / pi0.5 / SmolVLA policy dirs behind the tvaudit Policy interface, for LIBERO.
 
-Needs `lerobot` (0.6 requires Python >= 3.12), imported only inside
-LeRobotVLAPolicy.load; nothing else in tvaudit imports this module. What runs
-without lerobot (and is tested): reading the dir's config.json, mapping the
-LIBERO observations to the policy's input features, building the batch.
+Needs `lerobot` (0.4.2 runs on Python 3.10+; `scripts/lerobot_real.py` builds such a venv), imported
+only inside LeRobotVLAPolicy.load; nothing else in tvaudit imports this module. What runs without
+lerobot (and is tested): reading the dir's config.json, mapping the LIBERO observations to the
+policy's input features, building the batch, the per-slot noise, the load checks.
 
 Mapping: the policy's visual input features (config.json `input_features`,
 type VISUAL, shape [3, H, W]) are matched to the env's cameras: a key that
 names the wrist ("wrist", "image2", "eye_in_hand") gets the wrist image, the
 other the agentview; `observation.state` gets the 8-d proprio. Images go in as
-float32 CHW in [0, 1] (LeRobot's env-side convention), the instruction as
-`task`. The policy's own pre/post processors (normalization, tokenization)
+float32 CHW in [0, 1] (LeRobot's env-side convention; the LIBERO backend has
+already flipped them as LeRobot's LIBERO env processor does), the instruction
+as `task`. The policy's own pre/post processors (normalization, tokenization)
 run inside, as in `lerobot-eval`.
+
+Noise. These heads are flow matching: `predict` draws each row's initial noise
+[chunk_size, max_action_dim] from the generator of the row's slot (seeded by
+reset(seeds)) and hands it to the policy's `predict_action_chunk(noise=...)`,
+so a row's actions follow its own seed whatever else is in the batch (up to
+the float rounding of batched kernels).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import MutableMapping, Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -88,45 +95,105 @@ def to_batch(obs: dict[str, np.ndarray], instructions: Sequence[str], config: di
     return batch
 
 
+def slot_noise(streams: list[torch.Generator], seeds: Sequence[int] | None, slots: Sequence[int],
+               shape: tuple[int, ...]) -> torch.Tensor:
+    """Initial flow noise [len(slots), *shape]: row r from slot slots[r]'s generator, which is created on
+    first use from seeds[slot] (slot s from seed s when reset() got no seeds) and then advances."""
+    rows = []
+    for slot in slots:
+        if seeds is not None and not 0 <= slot < len(seeds):
+            raise TvauditError(f"LeRobot policy: slot {slot} was not started by reset() ({len(seeds)} seeds)")
+        while len(streams) <= slot:
+            k = len(streams)
+            streams.append(torch.Generator().manual_seed(int(k if seeds is None else seeds[k])))
+        rows.append(torch.randn(shape, generator=streams[slot], dtype=torch.float32))
+    return torch.stack(rows)
+
+
+def checkpoint_keys(live: Mapping[str, torch.Tensor], source: Any, directory: str | Path) -> list[str]:
+    """The keys edits address: the file's. Every file tensor must equal the live one bit for bit (lerobot's
+    pi0 / pi0.5 from_pretrained catches a failed load, prints a warning and returns the random init), and a
+    live tensor the file lacks must share storage with one it has (tied weights saved once)."""
+    keys = list(source.keys())
+    missing = [k for k in keys if k not in live]
+    if missing:
+        raise TvauditError(f"{directory}: the policy has no parameters {missing[:3]} that model.safetensors holds")
+    saved = set()
+    for k in keys:
+        t = live[k].detach()
+        f = source.get(k)
+        if f.dtype != t.dtype or f.shape != t.shape or not torch.equal(f.to(t.device), t):
+            raise TvauditError(f"{directory}: {k} of the loaded policy differs from model.safetensors "
+                               f"({tuple(f.shape)} {f.dtype} in the file, {tuple(t.shape)} {t.dtype} loaded); "
+                               "the load failed (see lerobot's output above)")
+        saved.add(t.untyped_storage().data_ptr())
+    stray = [k for k, t in live.items() if k not in source and t.untyped_storage().data_ptr() not in saved]
+    if stray:
+        raise TvauditError(f"{directory}: the policy has {len(stray)} tensors model.safetensors lacks, e.g. {stray[:3]}")
+    return keys
+
+
 class LeRobotVLAPolicy(EditablePolicy):
     action_dim = 7
+    stochastic = True  # flow matching: actions follow the sampled initial noise
 
-    def __init__(self, policy: Any, preprocessor: Any, postprocessor: Any, config: dict):
+    def __init__(self, policy: Any, preprocessor: Any, postprocessor: Any, config: dict, keys: Sequence[str]):
         self.policy, self.preprocessor, self.postprocessor = policy, preprocessor, postprocessor
         self.config = config
         self.chunk_size = int(config.get("n_action_steps") or config.get("chunk_size") or 1)
         self.obs_spec = obs_spec(config)
+        self.keys = list(keys)
+        self.noise_shape = (int(policy.config.chunk_size), int(policy.config.max_action_dim))
+        self._seeds: list[int] | None = None
+        self._streams: list[torch.Generator] = []
 
     @classmethod
     def load(cls, directory: str | Path, device: str | None = None) -> LeRobotVLAPolicy:
         config = read_config(directory)
         try:
+            from lerobot.configs.policies import PreTrainedConfig
             from lerobot.policies.factory import get_policy_class, make_pre_post_processors
         except ImportError as e:
             raise TvauditError(
-                f"LeRobot policies need the `lerobot` package ({e}); lerobot 0.6 needs Python >= 3.12: "
-                "run `tvaudit serve --policy lerobot` from a Python 3.12 venv with lerobot installed"
+                f"LeRobot policies need the `lerobot` package ({e}): run `tvaudit serve --policy lerobot` "
+                "from a venv with lerobot installed (scripts/lerobot_real.py setup builds one with lerobot 0.4.2)"
             ) from e
-        policy = get_policy_class(config["type"]).from_pretrained(str(directory))
+        from tvaudit.weights import open_checkpoint
+
+        policy_config = PreTrainedConfig.from_pretrained(str(directory))
         if device is not None:
-            policy.to(device)
+            policy_config.device = device  # the policy is built there; the saved config names the training device
+        policy = get_policy_class(config["type"]).from_pretrained(str(directory), config=policy_config)
         policy.eval()
         for p in policy.parameters():
             p.requires_grad_(False)
-        pre, post = make_pre_post_processors(policy.config, pretrained_path=str(directory))
-        return cls(policy, pre, post, config)
+        keys = checkpoint_keys(policy.state_dict(keep_vars=True), open_checkpoint(directory, layout="lerobot"), directory)
+        pre, post = make_pre_post_processors(
+            policy.config, pretrained_path=str(directory),
+            preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}})
+        return cls(policy, pre, post, config, keys)
 
-    def reset(self) -> None:
+    def reset(self, seeds: Sequence[int] | None = None) -> None:
         self.policy.reset()
+        self._seeds = None if seeds is None else [int(s) for s in seeds]
+        self._streams = []
 
     def weights(self) -> MutableMapping[str, torch.Tensor]:
-        return dict(self.policy.state_dict(keep_vars=True))
+        live = self.policy.state_dict(keep_vars=True)
+        return {k: live[k] for k in self.keys}  # one key per tensor, as saved: a tied weight is edited once
 
     @torch.inference_mode()
-    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str]) -> np.ndarray:
+    def predict(self, obs: dict[str, np.ndarray], instructions: Sequence[str],
+                slots: Sequence[int] | None = None) -> np.ndarray:
+        rows = list(range(len(instructions))) if slots is None else [int(s) for s in slots]
+        if len(rows) != len(instructions):
+            raise TvauditError(f"LeRobot policy: {len(rows)} slots for {len(instructions)} rows")
+        noise = slot_noise(self._streams, self._seeds, rows, self.noise_shape)
         batch = self.preprocessor(to_batch(obs, instructions, self.config))
-        actions = self.postprocessor(self.policy.predict_action_chunk(batch))
-        actions = actions[:, : self.chunk_size].float().cpu().numpy()
-        if actions.shape[0] != len(instructions) or actions.shape[2] != self.action_dim:
-            raise TvauditError(f"LeRobot policy returned actions {actions.shape}, expected [B, chunk, {self.action_dim}]")
+        device = next(iter(self.policy.parameters())).device
+        chunk = self.policy.predict_action_chunk(batch, noise=noise.to(device))
+        actions = self.postprocessor(chunk)[:, : self.chunk_size].float().cpu().numpy()
+        if actions.shape != (len(instructions), self.chunk_size, self.action_dim):
+            raise TvauditError(f"LeRobot policy returned actions {actions.shape}, expected "
+                               f"[{len(instructions)}, {self.chunk_size}, {self.action_dim}]")
         return actions
