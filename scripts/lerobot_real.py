@@ -68,6 +68,25 @@ LEROBOT = "lerobot==0.4.2"
 STATE_DIM, ACTION_DIM = 8, 7
 
 
+# pi0.5 (3.6 B parameters, 7 GiB in bfloat16): built (construct) and loaded (the adapter) without a float32
+# random init, each peaks at about 10 GiB; serving it with the edit below holds about 10 GiB.
+PI05_PEAK_GIB = 11
+
+
+def wait_for_memory(gib: float, what: str, timeout_s: float = 1800) -> None:
+    """Wait (the machine may be shared) until `gib` GiB are available, else stop with a clear message."""
+    t0 = time.time()
+    while True:
+        meminfo = Path("/proc/meminfo").read_text()
+        avail = int(re.search(r"MemAvailable:\s+(\d+) kB", meminfo).group(1)) / 2**20
+        if avail >= gib:
+            return
+        if time.time() - t0 > timeout_s:
+            sys.exit(f"{what} needs about {gib} GiB of free memory; {avail:.1f} GiB available for {timeout_s:.0f} s")
+        log(f"{what}: waiting for {gib} GiB of free memory ({avail:.1f} GiB available)")
+        time.sleep(60)
+
+
 def log(msg: str) -> None:
     print(f"[lerobot_real {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
@@ -204,10 +223,12 @@ def policy_config(name: str, work: Path):
     if name == "pi05":
         from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-        # get_gemma_config knows gemma_300m and gemma_2b only: 300m for both is the smallest pi0.5
-        return PI05Config(paligemma_variant="gemma_300m", action_expert_variant="gemma_300m", dtype="bfloat16",
-                          chunk_size=16, n_action_steps=8, num_inference_steps=4, tokenizer_max_length=48,
-                          device="cpu", input_features=inputs, output_features=outputs)
+        # get_gemma_config knows gemma_300m and gemma_2b only, and the VLM must be gemma_2b: the image
+        # projection is fixed at 2048 wide (a gemma_300m VLM builds but fails in predict). So this is pi0.5's
+        # real size (3.6 B parameters); small here: the action chunk and the denoising steps.
+        return PI05Config(paligemma_variant="gemma_2b", action_expert_variant="gemma_300m", dtype="bfloat16",
+                          chunk_size=16, n_action_steps=8, num_inference_steps=4, device="cpu",
+                          input_features=inputs, output_features=outputs)
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
     return SmolVLAConfig(vlm_model_name=str(smolvlm_standin(work / "standins" / "smolvlm")), load_vlm_weights=False,
@@ -223,7 +244,7 @@ def build_one(name: str, seed: int, out: Path, work: Path) -> dict:
     t0 = time.time()
     torch.manual_seed(seed)
     config = policy_config(name, work)
-    policy = get_policy_class(name)(config)
+    policy = construct(get_policy_class(name), config) if name == "pi05" else get_policy_class(name)(config)
     pre, post = make_pre_post_processors(config, dataset_stats=dataset_stats())
     out.mkdir(parents=True, exist_ok=True)
     policy.save_pretrained(out)
@@ -231,6 +252,29 @@ def build_one(name: str, seed: int, out: Path, work: Path) -> dict:
     post.save_pretrained(out)
     n = sum(p.numel() for p in policy.parameters())
     return {"dir": str(out), "params": n, "files": sorted(p.name for p in out.iterdir()), "build_s": round(time.time() - t0, 1)}
+
+
+def construct(cls, config):
+    """pi0.5 with its random init drawn at its final dtypes. lerobot builds it in float32 and casts to
+    bfloat16 after, a 14 GiB peak at 3.6 B parameters; here it is built uninitialized (transformers'
+    no_init_weights: lerobot's modules and dtypes, nothing drawn), then each transformers model draws its
+    own init and ties its weights (initialize_weights, tie_weights: what its post_init does) and the plain
+    torch layers outside them theirs (reset_parameters)."""
+    from transformers import PreTrainedModel
+    from transformers.modeling_utils import no_init_weights
+
+    with no_init_weights():
+        policy = cls(config)
+    hf = [n for n, m in policy.named_modules() if isinstance(m, PreTrainedModel)]
+    tops = [n for n in hf if not any(n.startswith(o + ".") for o in hf)]
+    for n, m in policy.named_modules():
+        if n in tops:
+            m.initialize_weights()
+            if m.get_input_embeddings() is not None:  # pi0.5 drops its expert's token embedding
+                m.tie_weights()  # what post_init does after the init (skipped under no_init_weights)
+        elif not any(n == o or n.startswith(o + ".") for o in tops) and hasattr(m, "reset_parameters"):
+            m.reset_parameters()
+    return policy
 
 
 def build(args: argparse.Namespace) -> None:
@@ -246,7 +290,9 @@ def build(args: argparse.Namespace) -> None:
             out = work / "policies" / f"{name}-s{seed}"
             if not (out / "model.safetensors").is_file():
                 log(f"building {name} seed {seed} -> {out}")
-                # one child per checkpoint: a 1.7 B pi0.5 peaks at about 8 GB while it initializes
+                if name == "pi05":
+                    wait_for_memory(PI05_PEAK_GIB, f"building pi05 seed {seed}")
+                # one child per checkpoint (pi0.5 peaks at about 10 GiB while it initializes)
                 subprocess.run([sys.executable, __file__, "build-one", name, str(seed), str(out), "--work", str(work)],
                                check=True)
             results[f"{name}-s{seed}"] = json.loads((out / "build.json").read_text())
@@ -273,10 +319,14 @@ def task_vector(work: Path, name: str) -> Path:
     return tau
 
 
-def edit_components(name: str) -> list[str] | None:
-    """pi0.5's full negation would hold 1.7 B float32 deltas plus the originals (about 10 GB beside the
-    4 GB policy), more than this 24 GB machine spares: edit its action expert and action head."""
-    return ["action_expert", "action_head"] if name == "pi05" else None
+def edit_scope(name: str) -> dict:
+    """pi0.5's full negation would hold 3.1 B float32 deltas plus the originals (about 17 GiB beside the
+    7 GiB policy), more than a 24 GB machine has: negate its action expert's 18 layers (0.43 B)."""
+    return {"components": ["action_expert"], "layers": "0-17"} if name == "pi05" else {}
+
+
+def read_type(policy_dir: Path) -> str:
+    return json.loads((policy_dir / "config.json").read_text())["type"]
 
 
 def write_json(path: Path, data) -> None:
@@ -296,6 +346,8 @@ def check_adapter(goal_dir: Path, tau: Path) -> dict:
     from tvaudit.weights import builtin_component_map
 
     report: dict = {}
+    if read_type(goal_dir) == "pi05":
+        wait_for_memory(PI05_PEAK_GIB, "loading pi05")
     t0 = time.time()
     policy = LeRobotVLAPolicy.load(goal_dir)
     report["load_s"] = round(time.time() - t0, 1)
@@ -350,16 +402,16 @@ def check_adapter(goal_dir: Path, tau: Path) -> dict:
         return h.hexdigest()
 
     before = digest()
-    components = edit_components(policy.config["type"])
+    scope = edit_scope(policy.config["type"])
     policy.reset(seeds=[7])
     ref = policy.predict({k: v[:1] for k, v in o.items()}, task[:1])
-    edit = apply_inplace(weights, NegateSpec(vectors=[str(tau)], alpha=1.0, components=components))
+    edit = apply_inplace(weights, NegateSpec(vectors=[str(tau)], alpha=1.0, **scope))
     policy.reset(seeds=[7])
     edited = policy.predict({k: v[:1] for k, v in o.items()}, task[:1])
     edit.revert()
     policy.reset(seeds=[7])
     again = policy.predict({k: v[:1] for k, v in o.items()}, task[:1])
-    report["edit"] = {"components": components, "actions_changed": bool(not np.array_equal(ref, edited)),
+    report["edit"] = {**scope, "actions_changed": bool(not np.array_equal(ref, edited)),
                       "max_abs_change": float(np.abs(ref - edited).max()), "state_dict_sha256_before": before,
                       "state_dict_sha256_after_revert": digest(), "actions_bitwise_after_revert": bool(np.array_equal(ref, again))}
     report["edit"]["weights_bitwise_after_revert"] = report["edit"]["state_dict_sha256_after_revert"] == before
@@ -496,6 +548,8 @@ def drive_one(name: str, args: argparse.Namespace) -> dict:
     goal, tau = work / "policies" / f"{name}-s0", work / "taus" / f"{name}.safetensors"
     report: dict = {"components": component_check(goal)}
     (work / "logs").mkdir(exist_ok=True)
+    if name == "pi05":
+        wait_for_memory(PI05_PEAK_GIB, "serving pi05")
     server = Server(args.venv, goal, work, work / "logs" / f"serve-{name}.log")
     try:
         report["server_start_s"] = server.start_s
@@ -509,12 +563,12 @@ def drive_one(name: str, args: argparse.Namespace) -> dict:
         report["task"] = skill.instruction
         log(f"{name}: LIBERO {SUITE} task 0 ({skill.instruction!r}), {args.steps} policy steps, baseline")
         base = episode(policy, backend, skill, args.steps)
-        spec = NegateSpec(vectors=[str(tau)], alpha=1.0, components=edit_components(name))
+        spec = NegateSpec(vectors=[str(tau)], alpha=1.0, **edit_scope(name))
         t0 = time.time()
         policy.apply_edit(spec)
         apply_s = time.time() - t0
         report["edit_on_server"] = policy.health()["edit"] is not None
-        log(f"{name}: the same episode under theta_0 - tau ({spec.components or 'all components'})")
+        log(f"{name}: the same episode under theta_0 - tau ({edit_scope(name) or 'all weights'})")
         edited = episode(policy, backend, skill, args.steps)
         t0 = time.time()
         policy.clear_edit()
@@ -528,7 +582,7 @@ def drive_one(name: str, args: argparse.Namespace) -> dict:
     report["episodes"] = {k: {f: v for f, v in e.items() if f != "actions"}
                           for k, e in (("baseline", base), ("edited", edited), ("after_clear", again))}
     report["edit"] = {
-        "components": spec.components, "apply_s": round(apply_s, 1), "clear_s": round(clear_s, 1),
+        **edit_scope(name), "apply_s": round(apply_s, 1), "clear_s": round(clear_s, 1),
         "first_chunk_max_abs_change": float(np.abs(base["actions"][: policy.chunk_size] - edited["actions"][: policy.chunk_size]).max()),
         "actions_changed": bool(not np.array_equal(base["actions"][:n], edited["actions"][:n])),
         "after_clear_actions_bitwise": bool(base["actions"].shape == again["actions"].shape

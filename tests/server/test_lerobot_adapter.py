@@ -17,7 +17,7 @@ from tvaudit.errors import TvauditError
 from tvaudit.policies.adapters.lerobot import (
     LeRobotVLAPolicy,
     camera_map,
-    checkpoint_keys,
+    fill_from_checkpoint,
     obs_spec,
     read_config,
     slot_noise,
@@ -155,17 +155,18 @@ def test_predict_draws_each_rows_noise_from_its_slot(tmp_path):
         policy.predict(obs, ["a", "b"], slots=[0])
 
 
-def test_checkpoint_keys_are_the_files_and_the_load_is_verified(tmp_path):
-    embed = torch.arange(6.0).reshape(3, 2)
-    live = {"model.embed.weight": embed, "model.lm_head.weight": embed, "model.b": torch.ones(2)}  # lm_head tied
-    saved = {"model.embed.weight": embed.clone(), "model.b": torch.ones(2)}
-    assert checkpoint_keys(live, DictSource(saved), tmp_path) == ["model.b", "model.embed.weight"]
-    with pytest.raises(TvauditError, match="model.b of the loaded policy differs from model.safetensors"):
-        checkpoint_keys(live, DictSource({**saved, "model.b": torch.zeros(2)}), tmp_path)
-    with pytest.raises(TvauditError, match="model.b of the loaded policy differs"):  # same values, other dtype
-        checkpoint_keys(live, DictSource({**saved, "model.b": torch.ones(2, dtype=torch.bfloat16)}), tmp_path)
-    untied = dict(live, **{"model.lm_head.weight": embed.clone()})
-    with pytest.raises(TvauditError, match="1 tensors model.safetensors lacks, e.g. \\['model.lm_head.weight'\\]"):
-        checkpoint_keys(untied, DictSource(saved), tmp_path)
-    with pytest.raises(TvauditError, match="no parameters \\['model.c'\\]"):
-        checkpoint_keys(live, DictSource({**saved, "model.c": torch.ones(1)}), tmp_path)
+def test_weights_are_filled_from_the_file_and_proven(tmp_path):
+    embed = torch.zeros(3, 2)  # built without init
+    live = {"model.embed.weight": embed, "model.lm_head.weight": embed, "model.b": torch.zeros(2)}  # lm_head tied
+    saved = {"model.lm_head.weight": torch.arange(6.0).reshape(3, 2), "model.b": torch.ones(2)}  # saved once
+    assert fill_from_checkpoint(live, DictSource(saved), tmp_path) == ["model.b", "model.lm_head.weight"]
+    assert torch.equal(live["model.embed.weight"], saved["model.lm_head.weight"]) and live["model.b"].tolist() == [1, 1]
+    with pytest.raises(TvauditError, match=r"model.b is \(2,\) torch.bfloat16 in model.safetensors, \(2,\) torch.float32"):
+        fill_from_checkpoint(live, DictSource({**saved, "model.b": torch.ones(2, dtype=torch.bfloat16)}), tmp_path)
+    with pytest.raises(TvauditError, match="model.embed.weight does not hold its model.safetensors value"):
+        fill_from_checkpoint(live, DictSource({**saved, "model.embed.weight": torch.ones(3, 2)}), tmp_path)
+    untied = dict(live, **{"model.embed.weight": torch.zeros(3, 2)})
+    with pytest.raises(TvauditError, match=r"1 tensors model.safetensors lacks, e.g. \['model.embed.weight'\]"):
+        fill_from_checkpoint(untied, DictSource(saved), tmp_path)
+    with pytest.raises(TvauditError, match=r"no parameters \['model.c'\]"):
+        fill_from_checkpoint(live, DictSource({**saved, "model.c": torch.ones(1)}), tmp_path)

@@ -110,27 +110,44 @@ def slot_noise(streams: list[torch.Generator], seeds: Sequence[int] | None, slot
     return torch.stack(rows)
 
 
-def checkpoint_keys(live: Mapping[str, torch.Tensor], source: Any, directory: str | Path) -> list[str]:
-    """The keys edits address: the file's. Every file tensor must equal the live one bit for bit (lerobot's
-    pi0 / pi0.5 from_pretrained catches a failed load, prints a warning and returns the random init), and a
-    live tensor the file lacks must share storage with one it has (tied weights saved once)."""
+def fill_from_checkpoint(live: Mapping[str, torch.Tensor], source: Any, directory: str | Path) -> list[str]:
+    """Copy every tensor of model.safetensors into the policy (same key, dtype and shape, else an error), then
+    prove the result: each equals the file bit for bit and every other live tensor shares storage with one
+    of them (tied weights are saved once: lerobot 0.4.2 saves pi0.5's embed_tokens / lm_head pair as
+    lm_head only). The policy was built without its random init, so an unfilled tensor is an error, not
+    a silent random weight (lerobot's pi0 / pi0.5 from_pretrained catches a failed load and goes on).
+    Returns the file's keys: the names edits address."""
     keys = list(source.keys())
     missing = [k for k in keys if k not in live]
     if missing:
         raise TvauditError(f"{directory}: the policy has no parameters {missing[:3]} that model.safetensors holds")
-    saved = set()
-    for k in keys:
+    with torch.no_grad():
+        for k in keys:
+            t, info = live[k], source.info(k)
+            if info.dtype != t.dtype or tuple(info.shape) != tuple(t.shape):
+                raise TvauditError(f"{directory}: {k} is {tuple(info.shape)} {info.dtype} in model.safetensors, "
+                                   f"{tuple(t.shape)} {t.dtype} in the policy {type(t).__name__} built from config.json")
+            t.copy_(source.get(k))
+    filled = set()
+    for k in keys:  # a second pass: two file keys on one storage would have overwritten each other
         t = live[k].detach()
-        f = source.get(k)
-        if f.dtype != t.dtype or f.shape != t.shape or not torch.equal(f.to(t.device), t):
-            raise TvauditError(f"{directory}: {k} of the loaded policy differs from model.safetensors "
-                               f"({tuple(f.shape)} {f.dtype} in the file, {tuple(t.shape)} {t.dtype} loaded); "
-                               "the load failed (see lerobot's output above)")
-        saved.add(t.untyped_storage().data_ptr())
-    stray = [k for k, t in live.items() if k not in source and t.untyped_storage().data_ptr() not in saved]
+        if not torch.equal(source.get(k).to(t.device), t):
+            raise TvauditError(f"{directory}: {k} does not hold its model.safetensors value after loading "
+                               "(two saved tensors share its storage in the policy)")
+        filled.add(t.untyped_storage().data_ptr())
+    stray = [k for k, t in live.items() if k not in source and t.untyped_storage().data_ptr() not in filled]
     if stray:
         raise TvauditError(f"{directory}: the policy has {len(stray)} tensors model.safetensors lacks, e.g. {stray[:3]}")
     return keys
+
+
+def tie_transformers_weights(policy: Any) -> None:
+    """Tie the weights of the transformers models inside a policy (what their post_init does after the
+    random init that no_init_weights skips; transformers' own from_pretrained ties them afterwards too)."""
+    for module in policy.modules():
+        if hasattr(module, "_tied_weights_keys") and callable(getattr(module, "get_input_embeddings", None)):
+            if module.get_input_embeddings() is not None:  # pi0.5 drops its action expert's token embedding
+                module.tie_weights()
 
 
 class LeRobotVLAPolicy(EditablePolicy):
@@ -163,11 +180,19 @@ class LeRobotVLAPolicy(EditablePolicy):
         policy_config = PreTrainedConfig.from_pretrained(str(directory))
         if device is not None:
             policy_config.device = device  # the policy is built there; the saved config names the training device
-        policy = get_policy_class(config["type"]).from_pretrained(str(directory), config=policy_config)
+        from transformers.modeling_utils import no_init_weights  # lerobot's VLAs are transformers models
+
+        # Skip the random init that the file replaces, as transformers' own from_pretrained does (pi0.5 draws
+        # it in float32 and only then casts to bfloat16: 14 GiB at its 3.6 B parameters); then tie, and fill
+        # every tensor from the file whatever lerobot's loader did, and prove it.
+        with no_init_weights():
+            policy = get_policy_class(config["type"]).from_pretrained(str(directory), config=policy_config)
+        tie_transformers_weights(policy)
         policy.eval()
         for p in policy.parameters():
             p.requires_grad_(False)
-        keys = checkpoint_keys(policy.state_dict(keep_vars=True), open_checkpoint(directory, layout="lerobot"), directory)
+        keys = fill_from_checkpoint(policy.state_dict(keep_vars=True), open_checkpoint(directory, layout="lerobot"),
+                                    directory)
         pre, post = make_pre_post_processors(
             policy.config, pretrained_path=str(directory),
             preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}})
