@@ -1,20 +1,21 @@
 #!/usr/bin/env python
 """Run tvaudit's LeRobot adapter for real: lerobot 0.4.2's pi0.5 and SmolVLA, served, driving LIBERO.
 
-Not part of CI (it installs a multi-GB venv and builds a 1.7 B-parameter pi0.5). Offline: no model hub
+Not part of CI (it installs a 5 GB venv and builds a 3.6 B-parameter pi0.5). Offline: no model hub
 (HF_HUB_OFFLINE=1); what the hub would give is built locally (stand-ins, below). Stages, each run by the
 interpreter it needs (`all` runs the three in order and starts each in the right one):
 
   setup  any Python >= 3.10: the isolated policy venv (lerobot 0.4.2 beside PyPI's torch 2.12.0 and
          torchvision 0.27.0, tvaudit --no-deps), so lerobot's pins never meet tvaudit's own venv.
   build  the policy venv: the stand-ins, then pi0.5 and SmolVLA policies from LeRobot's own classes with
-         small random-init configs, two seeds each, saved with their own save_pretrained (config.json,
-         model.safetensors, the pre/post-processor files); then the adapter in process: weights equal to
-         the files, every key in the lerobot component map, per-slot noise, an edit reverted bitwise.
-  drive  tvaudit's main venv (with LIBERO): tau = theta(seed 1) - theta(seed 0) via `tvaudit vector`;
-         each policy behind `tvaudit serve --policy lerobot` (policy venv); LIBERO libero_goal task 0
-         steps through RemotePolicy; the negation applied over HTTP (actions change) and cleared
-         (actions bitwise the originals again).
+         random-init configs (SmolVLA tiny; pi0.5 at its only runnable size), two seeds each, saved with
+         their own save_pretrained (config.json, model.safetensors, the pre/post-processor files); tau =
+         theta(seed 1) - theta(seed 0) by `tvaudit vector`; then the adapter in process: weights equal to
+         the file, every key in the lerobot component map, per-slot noise, an edit reverted bitwise.
+  drive  tvaudit's main venv (with LIBERO): each policy behind `tvaudit serve --policy lerobot` (policy
+         venv); LIBERO libero_goal task 0 steps through RemotePolicy; the negation of tau applied over
+         HTTP (actions change) and cleared (the episode replays bit for bit); the component map on the
+         saved keys.
 
 Stand-ins (none of lerobot is stubbed):
   - pi0.5's tokenizer: lerobot's pi05 preprocessor loads `google/paligemma-3b-pt-224` by hub id; a
@@ -28,7 +29,8 @@ Stand-ins (none of lerobot is stubbed):
     (in an openpi checkout: src/openpi/models_pytorch/transformers_replace). Without it pi0.5 is skipped.
 
 Usage (from tvaudit's main venv, with LIBERO installed):
-  python scripts/lerobot_real.py all [--work DIR] [--venv DIR] [--transformers-replace DIR]
+  python scripts/lerobot_real.py all [--work DIR] [--venv DIR] [--transformers-replace DIR] [--steps N]
+Results: WORK/build-report.json and WORK/drive-report.json (server logs in WORK/logs).
 """
 
 from __future__ import annotations
@@ -64,8 +66,7 @@ TVAUDIT_SERVE_DEPS = ["pydantic>=2.6", "typer>=0.12", "rich>=13", "pyyaml>=6", "
                       "statsmodels>=0.14", "matplotlib>=3.8", "pillow"]
 LEROBOT = "lerobot==0.4.2"
 
-# Made-up normalization statistics (no dataset here): LIBERO-like ranges.
-STATE_DIM, ACTION_DIM = 8, 7
+STATE_DIM, ACTION_DIM = 8, 7  # LIBERO's proprio and OSC_POSE action
 
 
 # pi0.5 (3.6 B parameters, 7 GiB in bfloat16): built (construct) and loaded (the adapter) without a float32
@@ -209,6 +210,7 @@ def features(image_side: int):
 
 
 def dataset_stats():
+    """Made-up normalizer statistics (no dataset here), LIBERO-like ranges."""
     import torch
 
     def stats(dim: int, lo: float, hi: float) -> dict:
@@ -320,8 +322,8 @@ def task_vector(work: Path, name: str) -> Path:
 
 
 def edit_scope(name: str) -> dict:
-    """pi0.5's full negation would hold 3.1 B float32 deltas plus the originals (about 17 GiB beside the
-    7 GiB policy), more than a 24 GB machine has: negate its action expert's 18 layers (0.43 B)."""
+    """pi0.5's full negation would hold 3.6 B float32 deltas (13.5 GiB) and the originals (6.7 GiB) beside
+    the 7 GiB policy, more than a 24 GB machine has: negate its action expert's 18 layers (0.43 B)."""
     return {"components": ["action_expert"], "layers": "0-17"} if name == "pi05" else {}
 
 
@@ -346,6 +348,7 @@ def check_adapter(goal_dir: Path, tau: Path) -> dict:
     from tvaudit.weights import builtin_component_map
 
     report: dict = {}
+    log(f"checking the adapter in process on {goal_dir}")
     if read_type(goal_dir) == "pi05":
         wait_for_memory(PI05_PEAK_GIB, "loading pi05")
     t0 = time.time()
@@ -455,11 +458,11 @@ def torch_numel(shape) -> int:
 class Server:
     """`tvaudit serve --policy lerobot` in the policy venv, on a free loopback port."""
 
-    def __init__(self, venv: Path, checkpoint: Path, work: Path, log_path: Path):
+    def __init__(self, venv: Path, checkpoint: Path, work: Path, log_path: Path, extra: list[str]):
         self.log_path = log_path
         self._log = open(log_path, "w")
         cmd = [str(venv / "bin" / "tvaudit"), "serve", "--policy", "lerobot", "--checkpoint", str(checkpoint),
-               "--host", "127.0.0.1", "--port", "0", "--device", "cpu"]
+               "--host", "127.0.0.1", "--port", "0", "--device", "cpu", *extra]
         self.t0 = time.time()
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=offline_env(work))
         self.url = self._wait_url(timeout=900)
@@ -550,7 +553,7 @@ def drive_one(name: str, args: argparse.Namespace) -> dict:
     (work / "logs").mkdir(exist_ok=True)
     if name == "pi05":
         wait_for_memory(PI05_PEAK_GIB, "serving pi05")
-    server = Server(args.venv, goal, work, work / "logs" / f"serve-{name}.log")
+    server = Server(args.venv, goal, work, work / "logs" / f"serve-{name}.log", args.serve_arg)
     try:
         report["server_start_s"] = server.start_s
         policy = RemotePolicy(server.url, timeout=900)
@@ -614,11 +617,15 @@ def main() -> None:
     sub = ap.add_subparsers(dest="stage", required=True)
     for stage in ("setup", "build", "drive", "all"):
         p = sub.add_parser(stage)
-        p.add_argument("--work", type=Path, default=CACHE / "lerobot-real")
-        p.add_argument("--venv", type=Path, default=CACHE / "lerobot-venv")
-        p.add_argument("--transformers-replace", type=Path, default=None)
+        p.add_argument("--work", type=Path, default=CACHE / "lerobot-real",
+                       help="policies, stand-ins, task vectors, logs, reports (default: $TVAUDIT_CACHE/lerobot-real)")
+        p.add_argument("--venv", type=Path, default=CACHE / "lerobot-venv", help="the policy venv (about 5 GB)")
+        p.add_argument("--transformers-replace", type=Path, default=None,
+                       help="setup: openpi's src/openpi/models_pytorch/transformers_replace (pi0.5 needs it)")
         p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
         p.add_argument("--steps", type=int, default=24, help="policy steps per LIBERO episode")
+        p.add_argument("--serve-arg", action="append", default=[],
+                       help="extra `tvaudit serve` option (repeat), e.g. --serve-arg=--lease=600")
     one = sub.add_parser("build-one")
     one.add_argument("name", choices=POLICIES)
     one.add_argument("seed", type=int)

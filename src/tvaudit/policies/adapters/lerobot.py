@@ -126,7 +126,7 @@ def fill_from_checkpoint(live: Mapping[str, torch.Tensor], source: Any, director
             t, info = live[k], source.info(k)
             if info.dtype != t.dtype or tuple(info.shape) != tuple(t.shape):
                 raise TvauditError(f"{directory}: {k} is {tuple(info.shape)} {info.dtype} in model.safetensors, "
-                                   f"{tuple(t.shape)} {t.dtype} in the policy {type(t).__name__} built from config.json")
+                                   f"{tuple(t.shape)} {t.dtype} in the policy built from its config.json")
             t.copy_(source.get(k))
     filled = set()
     for k in keys:  # a second pass: two file keys on one storage would have overwritten each other
@@ -170,6 +170,7 @@ class LeRobotVLAPolicy(EditablePolicy):
         try:
             from lerobot.configs.policies import PreTrainedConfig
             from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+            from transformers.modeling_utils import no_init_weights  # lerobot's VLAs are transformers models
         except ImportError as e:
             raise TvauditError(
                 f"LeRobot policies need the `lerobot` package ({e}): run `tvaudit serve --policy lerobot` "
@@ -180,8 +181,6 @@ class LeRobotVLAPolicy(EditablePolicy):
         policy_config = PreTrainedConfig.from_pretrained(str(directory))
         if device is not None:
             policy_config.device = device  # the policy is built there; the saved config names the training device
-        from transformers.modeling_utils import no_init_weights  # lerobot's VLAs are transformers models
-
         # Skip the random init that the file replaces, as transformers' own from_pretrained does (pi0.5 draws
         # it in float32 and only then casts to bfloat16: 14 GiB at its 3.6 B parameters); then tie, and fill
         # every tensor from the file whatever lerobot's loader did, and prove it.
