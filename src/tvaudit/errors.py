@@ -18,3 +18,11 @@ def warn_or_raise(message: str, strict: bool) -> None:
     import warnings
 
     warnings.warn(message, TvauditWarning, stacklevel=3)
+
+
+def closest(name: str, known) -> str | None:
+    """The known name closest to a misspelled one (for "did you mean"), or None."""
+    import difflib
+
+    close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1)
+    return close[0] if close else None

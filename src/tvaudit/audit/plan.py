@@ -12,7 +12,6 @@ errors pydantic finds and for the ones found later against the suite and the sou
 
 from __future__ import annotations
 
-import difflib
 from functools import cache
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -23,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 from tvaudit.audit.kinds import KINDS, registry_version
 from tvaudit.audit.kinds.base import Entry, Seed, Trials
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
-from tvaudit.errors import TvauditError
+from tvaudit.errors import TvauditError, closest
 from tvaudit.stats.taxonomy import Thresholds
 
 
@@ -213,13 +212,13 @@ def _format_errors(e: ValidationError, where: str, root: yaml.Node | None) -> st
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             known = _fields_at(KINDS[kind] if kind else AuditPlan, loc[2:-1] if kind else loc[:-1])
-            close = difflib.get_close_matches(str(loc[-1]), known, n=1)
-            msg = f"unknown field `{loc[-1]}`" + (f"; did you mean `{close[0]}`?" if close else
+            close = closest(loc[-1], known)
+            msg = f"unknown field `{loc[-1]}`" + (f"; did you mean `{close}`?" if close else
                                                   f"; known: {', '.join(known)}" if known else "")
         elif err["type"] == "union_tag_invalid":
             tag = str(err.get("ctx", {}).get("tag", ""))
-            close = difflib.get_close_matches(tag, list(KINDS), n=1)
-            msg = f"unknown entry kind {tag!r}" + (f"; did you mean {close[0]!r}?" if close else "") + \
+            close = closest(tag, KINDS)
+            msg = f"unknown entry kind {tag!r}" + (f"; did you mean {close!r}?" if close else "") + \
                 f" (known: {', '.join(KINDS)})"
         lines.append(f"{at}: `{field}`: {msg}")
     return "invalid audit plan:\n  " + "\n  ".join(lines)

@@ -28,7 +28,7 @@ from tvaudit.audit.planner import missing, plan_round, requests
 from tvaudit.audit.sources import Sources, resolve_sources
 from tvaudit.audit.writer import report_sections, write_outputs
 from tvaudit.envs.base import Skill, Suite
-from tvaudit.errors import TvauditError
+from tvaudit.errors import TvauditError, closest
 from tvaudit.provenance import package_versions
 from tvaudit.rollout.engine import Engine, Progress
 from tvaudit.rollout.executors import EXECUTORS, Executor, make_executor
@@ -71,10 +71,8 @@ def validate(plan: AuditPlan, src: Sources, runtime: Runtime) -> list[str]:
 
 
 def _did_you_mean(name: str, known: Sequence[str]) -> str:
-    import difflib
-
-    close = difflib.get_close_matches(name, list(known), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+    close = closest(name, known)
+    return f" (did you mean {close!r}?)" if close else ""
 
 
 def _dry_apply(runtime: Runtime, src: Sources, ctx: Context, items: Sequence[Planned]) -> None:

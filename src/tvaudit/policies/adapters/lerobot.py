@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from tvaudit.envs.libero import AGENTVIEW, PROPRIO, PROPRIO_DIM, WRIST
 from tvaudit.errors import TvauditError
+from tvaudit.observations import AGENTVIEW, PROPRIO, PROPRIO_DIM, WRIST
 from tvaudit.policies.base import EditablePolicy
 
 STATE_KEY = "observation.state"
