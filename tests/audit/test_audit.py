@@ -248,3 +248,16 @@ def test_driver_releases_its_policy_when_workers_hold_their_own(tmp_path):
     Audit(plan, tmp_path / "process", executor="process", workers=2, report=False).run()
     assert [p.closed for p in GainPolicy.instances] == [True]  # e.g. a served policy's claim, free for a worker
     assert read_cells(tmp_path / "process" / "cells.csv") == read_cells(tmp_path / "local" / "cells.csv")
+
+
+def test_a_finished_run_directory_answers_for_its_decisions(tmp_path):
+    from tvaudit.audit.runner import AuditRun
+
+    d = plan_dict(tmp_path, entries=[{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.8, 1.0, 1.2]}])
+    summary = Audit(parse_plan(d), tmp_path / "run", report=False).run()
+    run = AuditRun.open(tmp_path / "run")  # no rollout, no runtime: the stored plan, identity and episodes
+    assert run.alpha_star() == summary.alpha_star and run.alpha_star()
+    points = run.sweep_points()
+    assert {t: [p.alpha for p in pts] for t, pts in points.items()} == \
+        {t: [p.alpha for p in pts] for t, pts in summary.sweep.items()}
+    assert all(p.target_sr == q.target_sr for t in points for p, q in zip(points[t], summary.sweep[t], strict=True))
