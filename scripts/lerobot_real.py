@@ -461,8 +461,9 @@ class Server:
     def __init__(self, venv: Path, checkpoint: Path, work: Path, log_path: Path, extra: list[str]):
         self.log_path = log_path
         self._log = open(log_path, "w")
+        # loopback: no token needed (TVAUDIT_SERVE_TOKEN, if set, reaches both sides); edits read the task vectors
         cmd = [str(venv / "bin" / "tvaudit"), "serve", "--policy", "lerobot", "--checkpoint", str(checkpoint),
-               "--host", "127.0.0.1", "--port", "0", "--device", "cpu", *extra]
+               "--host", "127.0.0.1", "--port", "0", "--device", "cpu", "--allow-dir", str(work / "taus"), *extra]
         self.t0 = time.time()
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=offline_env(work))
         self.url = self._wait_url(timeout=900)
@@ -491,16 +492,6 @@ class Server:
         self._log.close()
 
 
-def reset(policy, seed: int) -> None:
-    """One episode slot seeded by `seed` (a server that predates per-episode seeds seeds slot 0 with 0)."""
-    import inspect
-
-    if "seeds" in inspect.signature(policy.reset).parameters:
-        policy.reset(seeds=[seed])
-    else:
-        policy.reset()
-
-
 def episode(policy, backend, skill, steps: int, seed: int = 0) -> dict:
     """`steps` policy steps (or to success) of `skill` at init index 0, one chunk per policy query;
     `observed` hashes every observation the policy was given (images and proprio)."""
@@ -514,7 +505,7 @@ def episode(policy, backend, skill, steps: int, seed: int = 0) -> dict:
         t0 = time.time()
         env.reset()
         reset_s = time.time() - t0
-        reset(policy, seed)
+        policy.reset(seeds=[seed])  # one episode slot
         actions, infer_s, step_s, success, done = [], [], [], False, 0
         while done < steps and not success:
             obs = {k: v[None] for k, v in env.observe().items()}
