@@ -570,6 +570,11 @@ def drive_one(name: str, args: argparse.Namespace) -> dict:
         log(f"{name}: the edit cleared, the baseline episode again")
         again = episode(policy, backend, skill, args.steps)
         policy.close()
+    except Exception as e:
+        if server.proc.poll() is not None:  # name the cause: a dead server only shows as a refused connection
+            raise SystemExit(f"tvaudit serve ({name}) exited with {server.proc.returncode} (-9: killed, e.g. by the "
+                             f"out-of-memory killer) during the run; its log: {server.log_path}") from e
+        raise
     finally:
         server.close()
     n = min(len(base["actions"]), len(edited["actions"]))
