@@ -12,7 +12,7 @@ from typing import Any
 import torch
 
 from tvaudit.diagnostics.data import DemoSource, MetaWorldDemos, Samples, draw_samples
-from tvaudit.errors import TvauditError
+from tvaudit.errors import TvauditError, closest
 from tvaudit.policies.models import HiddenStateModel, LossModel
 from tvaudit.vectors.apply import VectorCache
 from tvaudit.weights.source import DictSource
@@ -51,14 +51,20 @@ class Inputs:
     def check_layer(self, layer: str, where: str) -> None:
         known = self.hidden_layers()
         if layer not in known:
-            raise TvauditError(f"{where}: the policy has no hidden layer {layer!r}; it exposes {', '.join(known)}")
+            raise TvauditError(f"{where}: the policy has no hidden layer {layer!r}{_did_you_mean(layer, known)}; it "
+                               f"exposes {', '.join(known)}")
 
     def check_components(self, components, where: str) -> None:
         known = self.component_names()
         for c in components or ():
             if c not in known:
-                raise TvauditError(f"{where}: the policy's weights have no component {c!r}; they have "
-                                   f"{', '.join(known)}")
+                raise TvauditError(f"{where}: the policy's weights have no component {c!r}{_did_you_mean(c, known)}; "
+                                   f"they have {', '.join(known)}")
+
+
+def _did_you_mean(name: str, known) -> str:
+    close = closest(name, known)
+    return f" (did you mean {close!r}?)" if close else ""
 
 
 def policy_model(policy: Any) -> Any:

@@ -186,8 +186,8 @@ def path_section(paths: dict[str, Any], losses: dict[str, Any] | None):
                     twin.plot(lo[path]["betas"], lo[path][f"loss_{role}"], color=color, ls="--", lw=1,
                               label=f"loss {r[role]}")
                 twin.set_ylabel("teacher-forced loss (dashed)", fontsize=7)
-            if k == 0 and col == 0:
-                ax.legend(fontsize=7, frameon=False)
+            if col == 0:  # each row is another pair: its own legend
+                ax.legend(fontsize=7, frameon=False, loc="lower left")
         axes[k][0].set_xlabel("beta", fontsize=8)
         axes[k][1].set_xlabel("beta", fontsize=8)
     rule = paths["selective_rule"]
