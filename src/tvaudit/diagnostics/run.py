@@ -67,7 +67,7 @@ def plan_probes(plan, defaults: bool = False) -> list:
     path = plan.first("path")
     if path is not None:
         found.append(PathLoss(path))
-    return sorted(found, key=lambda p: ORDER.index(p.kind))
+    return sorted(found, key=lambda p: ORDER.index(p.kind) if p.kind in ORDER else len(ORDER))  # a new kind: last
 
 
 def runnable(probes: Sequence, policy: Any) -> list:
