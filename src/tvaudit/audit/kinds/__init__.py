@@ -52,6 +52,7 @@ from tvaudit.audit.kinds import (  # noqa: E402,F401
     restrict,
     paraphrase,
     edit,
+    path,
     unlearn,
     relearn,
 )
