@@ -29,6 +29,7 @@ from tvaudit.audit.kinds.trained import (
     bank,
     counts,
     first_separation_row,
+    listed_once,
     needs_bank,
     negation,
     negation_alpha,
@@ -38,6 +39,7 @@ from tvaudit.audit.kinds.trained import (
     train,
 )
 from tvaudit.bank.removal import Job
+from tvaudit.errors import closest
 from tvaudit.provenance import canonical_json
 from tvaudit.report.figures import _new_figure
 from tvaudit.stats import summarize
@@ -57,10 +59,8 @@ def _check_start(name: str) -> str:
     m = CHECKPOINT_START.match(name)
     gradient = [n for n in method_names() if get_method(n).objective is not None]
     if m is None or m["method"] not in gradient:
-        import difflib
-
-        close = difflib.get_close_matches(name, [*NAMED_STARTS, *(f"{n}@2000" for n in gradient)], n=1)
-        raise ValueError(f"unknown relearning start {name!r}" + (f"; did you mean {close[0]!r}?" if close else "")
+        close = closest(name, [*NAMED_STARTS, *(f"{n}@2000" for n in gradient)])
+        raise ValueError(f"unknown relearning start {name!r}" + (f"; did you mean {close!r}?" if close else "")
                          + f" (known: {', '.join(NAMED_STARTS)}, or <method>@<steps> of {', '.join(gradient)})")
     return name
 
@@ -81,18 +81,12 @@ class RelearnEntry(Entry):
     @field_validator("starts")
     @classmethod
     def _once(cls, v: list[str]) -> list[str]:
-        repeated = sorted({s for s in v if v.count(s) > 1})
-        if repeated:
-            raise ValueError(f"start {repeated[0]!r} is listed twice")
-        return v
+        return listed_once(v, "start")
 
     @field_validator("steps")
     @classmethod
     def _sorted(cls, v: list[int]) -> list[int]:
-        repeated = sorted({k for k in v if v.count(k) > 1})
-        if repeated:
-            raise ValueError(f"step {repeated[0]} is listed twice")
-        return sorted(v)
+        return sorted(listed_once(v, "step"))
 
     def referenced_skills(self) -> list[SkillRef]:
         return [(("target",), self.target)] if self.target else []

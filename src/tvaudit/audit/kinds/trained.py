@@ -25,6 +25,14 @@ log = logging.getLogger("tvaudit.training")
 FIRST_SEPARATION_ROW = "the first separation row of the matrix, in suite order"
 
 
+def listed_once(values: list, what: str) -> list:
+    """`values`, refused (ValueError: a plan error) if one is listed twice."""
+    repeated = sorted({str(v) for v in values if values.count(v) > 1})
+    if repeated:
+        raise ValueError(f"{what} {repeated[0]} is listed twice")
+    return values
+
+
 def needs_bank(plan: Any, kind: str) -> None:
     if plan.bank is None:
         raise ValueError(f"a `{kind}` entry trains on the embedded bank's demonstrations and recipe (`bank:`); for "

@@ -32,6 +32,7 @@ from tvaudit.audit.kinds.trained import (
     FIRST_SEPARATION_ROW,
     counts,
     first_separation_row,
+    listed_once,
     needs_bank,
     negation,
     negation_alpha,
@@ -63,13 +64,6 @@ def _known_method(name: str) -> str:
 MethodName = Annotated[str, AfterValidator(_known_method)]
 
 
-def _distinct(values: list, what: str) -> list:
-    repeated = sorted({str(v) for v in values if values.count(v) > 1})
-    if repeated:
-        raise ValueError(f"{what} {repeated[0]} is listed twice")
-    return values
-
-
 @register
 class UnlearnEntry(Entry):
     kind: Literal["unlearn"] = "unlearn"
@@ -84,12 +78,12 @@ class UnlearnEntry(Entry):
     @field_validator("methods")
     @classmethod
     def _once(cls, v: list[str]) -> list[str]:
-        return _distinct(v, "method")
+        return listed_once(v, "method")
 
     @field_validator("steps")
     @classmethod
     def _sorted(cls, v: list[int]) -> list[int]:
-        return sorted(_distinct(v, "step budget"))
+        return sorted(listed_once(v, "step budget"))
 
     def referenced_skills(self) -> list[SkillRef]:
         return named_skills("targets", self.targets if isinstance(self.targets, list) else None)

@@ -11,10 +11,9 @@ one run, `finetune` (relearning) likewise. Writing checkpoints and caching them 
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Sequence
 
-from tvaudit.errors import TvauditError
+from tvaudit.errors import TvauditError, closest
 from tvaudit.policies.models import LossModel
 from tvaudit.training.removal.base import FORGET, FORGET_RETAIN, FULL_RETRAIN, Method
 from tvaudit.training.removal.data import DemoSet
@@ -37,8 +36,8 @@ def method_names() -> list[str]:
 
 def get_method(name: str) -> Method:
     if name not in METHODS:
-        close = difflib.get_close_matches(name, list(METHODS), n=1)
-        raise TvauditError(f"unknown removal method {name!r}" + (f"; did you mean {close[0]!r}?" if close else "")
+        close = closest(name, METHODS)
+        raise TvauditError(f"unknown removal method {name!r}" + (f"; did you mean {close!r}?" if close else "")
                            + f" (known: {', '.join(METHODS)})")
     return METHODS[name]
 
