@@ -101,7 +101,7 @@ def _by_hand(episodes, condition_id, skill, indices):
 @pytest.mark.slow
 def test_e1_and_relearning_tables_are_the_stored_episodes_counted_by_hand(tiny, tmp_path):
     run = tmp_path / "run"
-    plan = parse_plan(tiny_plan({"kind": "matrix"}, {"kind": "heldout", "alphas": {"reach": 1.0}}, E1, RELEARN))
+    plan = parse_plan(tiny_plan({"kind": "heldout", "alphas": {"reach": 1.0}}, E1, RELEARN))
     summary = Audit(plan, run).run()
     episodes = _episodes(run)
     conditions = summary.run["conditions"]
