@@ -15,7 +15,7 @@ import logging
 from collections.abc import Sequence
 from typing import Any
 
-from tvaudit.audit.kinds.base import Planned, alpha_label
+from tvaudit.audit.kinds.base import Planned
 from tvaudit.bank.removal import Job, bank_at, ensure, recipe_steps
 from tvaudit.stats import success_rate, wilson_interval
 from tvaudit.training.removal import TrainRule, get_method, resolved
@@ -60,8 +60,8 @@ def negation_alpha(ctx, alpha: float | None, target: str) -> tuple[bool, float |
 
 
 def negation(ctx, where: str, target: str, alpha: float, evaluate, indices, kind: str, label: str) -> Planned:
-    return Planned(label or f"negation@a{alpha_label(alpha)}", target, ctx.negate([target], where, alpha), evaluate,
-                   indices, kind)
+    """theta_goal - alpha * tau_target: the same condition as the sweep's and heldout's at that alpha."""
+    return Planned(label, target, ctx.negate([target], where, alpha), evaluate, indices, kind)
 
 
 def replacement(ctx, where: str, label: str, target: str, path, evaluate, indices, kind: str) -> Planned:

@@ -26,6 +26,7 @@ from tvaudit.audit.kinds.base import (
     PositiveAlpha,
     SkillRef,
     Trials,
+    alpha_label,
     named_skills,
 )
 from tvaudit.audit.kinds.trained import (
@@ -43,7 +44,7 @@ from tvaudit.audit.kinds.trained import (
 )
 from tvaudit.errors import TvauditError
 from tvaudit.report.figures import _label_points, _new_figure
-from tvaudit.stats import summarize
+from tvaudit.stats import success_rate, summarize
 from tvaudit.stats.retention import control_metrics
 from tvaudit.training.removal import RemovalRule, get_method
 
@@ -122,7 +123,7 @@ class UnlearnEntry(Entry):
         for t in targets:
             decided, alpha = negation_alpha(ctx, self.alpha, t)
             if decided and alpha is not None:
-                label = self._label(ctx, t, f"negation@a{alpha:g}")
+                label = self._label(ctx, t, f"negation@a{alpha_label(alpha)}")
                 out.append((negation(ctx, where, t, alpha, ctx.skills, ind, self.kind, label),
                             {"method": "negation", "steps": None, "data": NEGATION_DATA, "gradient_steps": 0}))
             for m in self.methods:
@@ -163,12 +164,12 @@ class UnlearnEntry(Entry):
                                      "rows": []}
             if decided and alpha is None:
                 entry["note"] = f"the sweep gave {t!r} no alpha*: no negation row"
-            if not ctx.cells(base) or not all(ctx.complete(p) for p, _ in mine):
+            if not all(ctx.complete(p) for p in (base, *(p for p, _ in mine))):
                 section["targets"][t] = entry
                 continue
             rows = {r.edit: r for r in summarize(cells, thresholds=ctx.thresholds, n_bootstrap=1).rows}
-            b_sr = {s: ctx.sr(base, s) for s in ctx.skills}
-            b_ctrl = control_metrics(b_sr, b_sr, [s for s in ctx.skills if s != t])
+            b_sr = {c.task: success_rate(c.successes, c.trials) for c in ctx.cells(base)}
+            b_ctrl = control_metrics(b_sr, b_sr, [s for s in b_sr if s != t])
             entry["rows"].append({"label": "baseline", "method": "no-edit", "steps": None, "data": None,
                                   "gradient_steps": None, "target": counts(ctx, base, t),
                                   "raw_mean_control": b_ctrl.raw_mean_control,
