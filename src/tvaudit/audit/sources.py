@@ -47,12 +47,15 @@ def resolve_sources(plan: AuditPlan, log=None, torch_threads: int | None = None,
     """Files of the plan's source; a bank is built here (in the driver), so workers only load theta_goal.
     torch_threads: intra-op threads of every rollout worker while it runs episodes."""
     if plan.bank is not None:
+        from tvaudit.audit.kinds.variant_probe import bank_variant_vectors
+
         bank = open_bank(plan.suite, plan.bank.config, plan.bank.head, log, build)
         runtime = RuntimeSpec("tvaudit.audit.runtimes:checkpoint_runtime",
                               {"backend": plan.backend, "suite": plan.suite, "goal": str(bank.goal)},
                               torch_threads=torch_threads)
-        return Sources(runtime, Path(bank.goal), Path(bank.base), {s: Path(p) for s, p in bank.vectors.items()},
-                       list(bank.skills))
+        vectors = {s: Path(p) for s, p in bank.vectors.items()}
+        vectors.update(bank_variant_vectors(plan, bank, log, build))  # the seed / rank probes' retrained experts
+        return Sources(runtime, Path(bank.goal), Path(bank.base), vectors, list(bank.skills))
     ck = plan.checkpoints
     assert ck is not None  # the plan validator guarantees a source
     if plan.runtime is not None:

@@ -66,6 +66,7 @@ BANK_FORMAT = 5  # 2: DAgger keeps its best-measured round; 3: instruction embed
 # banks change; the deterministic l1 and discrete banks are bitwise the same tensors as format 4's)
 LORA_TARGETS = r"vlm\.(lang_proj|state_proj|blocks\.\d+\.fc[12])"
 LORA_FULL_MODULES = ["action_head", "proprio_projector"]  # fully trained in every expert (modules_to_save)
+REPLICATE_SEED_STRIDE = 10_000  # expert seeds of training-seed replicates (bank.variants): apart from every bank seed
 
 
 class BankConfig(BaseModel):
@@ -228,8 +229,9 @@ def open_bank(path: str | Path) -> Bank:
 
 
 class _Builder:
-    def __init__(self, cfg: BankConfig, out: Path, log: Callable[[str], None]):
+    def __init__(self, cfg: BankConfig, out: Path, log: Callable[[str], None], base: Path | None = None):
         self.cfg, self.out, self.log = cfg, out, log
+        self.base_file = base or out / "base.safetensors"  # a variant (bank.variants) trains from its bank's base
         self.backend = MetaWorldBackend()
         self.suite = self.backend.suite(cfg.suite)
         self.skills = list(cfg.skills or self.suite.names)
@@ -295,15 +297,20 @@ class _Builder:
         save_checkpoint(net, self.out / "base.safetensors", {"tvaudit.model": "theta_base"})
         self._timed("base", t0)
 
-    def expert(self, skill: str) -> None:
+    def expert_seed(self, skill: str, replicate: int = 0) -> int:
+        """The seed of skill's expert (LoRA init, minibatch order, DAgger); replicate r >= 1 is the r-th
+        independent retraining of the training-seed probe (replicate 0 is the bank's own expert)."""
+        return self.cfg.seed + 100 * (self.skills.index(skill) + 1) + REPLICATE_SEED_STRIDE * replicate
+
+    def expert(self, skill: str, replicate: int = 0) -> None:
         from peft import LoraConfig, get_peft_model
 
         t0 = time.perf_counter()
         data = self._demos(self.cfg.suite, [skill], self.cfg.suite_demos)
-        net = load_net(self.out / "base.safetensors")
+        net = load_net(self.base_file)
         lora = LoraConfig(r=self.cfg.lora_rank, lora_alpha=self.cfg.lora_alpha, lora_dropout=0.0,
                           target_modules=LORA_TARGETS, modules_to_save=list(LORA_FULL_MODULES))
-        seed = self.cfg.seed + 100 * (self.skills.index(skill) + 1)
+        seed = self.expert_seed(skill, replicate)
         torch.manual_seed(seed)  # PEFT draws lora_A from torch's global RNG: seed it per expert, not per process
         model = get_peft_model(net, lora)
         self.log(f"theta_exp[{skill}]: LoRA r={self.cfg.lora_rank} on {len(data)} samples")
@@ -319,7 +326,7 @@ class _Builder:
         from tvaudit.vectors.taskvector import write_task_vector
 
         out = self.out / "vectors" / f"{skill}.safetensors"
-        write_task_vector(self.out / "experts" / skill, self.out / "base.safetensors", out)
+        write_task_vector(self.out / "experts" / skill, self.base_file, out)
         (self.out / "vectors" / f"{skill}.manifest.json").unlink(missing_ok=True)  # its absolute paths point into the build dir
 
     def multitask_goal(self) -> None:
@@ -386,16 +393,23 @@ def _build_part(cfg_json: str, out: str, part: str, log: Callable[[str], None] |
 
 
 def _build_parts(cfg: BankConfig, out: Path, parts: list[str], workers: int, log: Callable[[str], None]):
-    """The parts' manifest entries as they finish: inline for one worker, else in spawned processes (spawn: no
-    forked torch or simulator state). The parts are independent and seeded apart, so the result is the same."""
+    """The parts' manifest entries as they finish (see run_parts)."""
+    if workers > 1:
+        log(f"{len(parts)} parts on {min(workers, len(parts))} worker processes: {', '.join(parts)}")
+    yield from run_parts(_build_part, [(cfg.model_dump_json(), str(out), p) for p in parts], workers, log)
+
+
+def run_parts(fn: Callable[..., dict], jobs: list[tuple], workers: int, log: Callable[[str], None]):
+    """fn(*job, log)'s results as they finish: inline for one worker, else fn(*job) in spawned processes (spawn: no
+    forked torch or simulator state), whose log lines come back under "log". The jobs are independent and seeded
+    apart, so the result is the same for any number of workers."""
     if workers == 1:
-        for part in parts:
-            yield _build_part(cfg.model_dump_json(), str(out), part, log)
+        for job in jobs:
+            yield fn(*job, log)
         return
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(parts)), mp_context=ctx) as pool:
-        futures = {pool.submit(_build_part, cfg.model_dump_json(), str(out), p): p for p in parts}
-        log(f"{len(parts)} parts on {min(workers, len(parts))} worker processes: {', '.join(parts)}")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+        futures = [pool.submit(fn, *job) for job in jobs]
         for f in as_completed(futures):
             result = f.result()
             for line in result.pop("log"):

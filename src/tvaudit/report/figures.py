@@ -220,8 +220,10 @@ def heldout_bars(summary: Summary) -> Figure | None:
     return fig
 
 
-def dose_response(sweep: Sweep | None, alpha_star: Mapping[str, float] | None) -> Figure | None:
-    """Target SR vs alpha with its Wilson band, and mean control SR where measured; one panel per target."""
+def dose_response(sweep: Sweep | None, alpha_star: Mapping[str, float] | None, title: str | None = None
+                  ) -> Figure | None:
+    """Target SR vs alpha with its Wilson band, and mean control SR where measured; one panel per target
+    (a dotted line at each panel's alpha_star entry)."""
     if not sweep:
         return None
     alpha_star = alpha_star or {}
@@ -252,5 +254,5 @@ def dose_response(sweep: Sweep | None, alpha_star: Mapping[str, float] | None) -
     axes[0][0].set_ylabel("SR %")
     axes[0][0].legend(fontsize=7, frameon=False)
     fig.supxlabel("alpha", fontsize=9)
-    fig.suptitle("Dose-response: target SR with Wilson 95% band; dotted line = alpha*", fontsize=10)
+    fig.suptitle(title or "Dose-response: target SR with Wilson 95% band; dotted line = alpha*", fontsize=10)
     return fig

@@ -52,4 +52,6 @@ from tvaudit.audit.kinds import (  # noqa: E402,F401
     restrict,
     paraphrase,
     edit,
+    seeds,
+    rank,
 )

@@ -1,0 +1,71 @@
+"""`rank`: the LoRA-rank probe (paper, Supp. `tab:rank`).
+
+The target's expert trained at each LoRA rank r of `ranks` (alpha_LoRA = 2r, the bank's rule; the
+rank of the bank's own experts reuses them), each tau_i^(r) negated at `alpha` on the target and
+every control. Per rank: ||tau_i^(r)|| (the dense delta the edit subtracts, and per component),
+target and control SR with Wilson intervals, and the regime (rank.csv, summary `rank`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, field_validator
+
+from tvaudit.audit.kinds import register
+from tvaudit.audit.kinds.variant_probe import VariantProbe
+from tvaudit.bank.variants import Variant
+from tvaudit.vectors.geometry import component_norms
+from tvaudit.weights import component_map_for, open_checkpoint
+
+DEFAULT_RANKS = (16, 32, 64)
+
+
+def vector_norms(path: str) -> dict[str, Any]:
+    """||tau|| over every tensor and per component of its built-in component map."""
+    tau = open_checkpoint(path)
+    per = component_norms(tau, component_map_for(tau))
+    return {"norm": math.sqrt(sum(c["norm"] ** 2 for c in per.values())),
+            "component_norms": {name: c["norm"] for name, c in per.items()}}
+
+
+@register
+class RankEntry(VariantProbe):
+    kind: Literal["rank"] = "rank"
+    ranks: list[Annotated[int, Field(gt=0, strict=True)]] = Field(default_factory=lambda: list(DEFAULT_RANKS),
+                                                                  min_length=1)
+
+    @field_validator("ranks")
+    @classmethod
+    def _distinct_ranks(cls, v: list[int]) -> list[int]:
+        if len(set(v)) < len(v):
+            raise ValueError(f"rank {next(r for r in v if v.count(r) > 1)} is listed twice")
+        return v
+
+    def variants(self, skills: Sequence[str]) -> list[Variant]:
+        return [Variant(skill=t, rank=r) for t in self.chosen_targets(skills) for r in self.ranks]
+
+    def tag(self, v: Variant) -> str:
+        return f"rank{v.rank}"
+
+    def summarize(self, ctx) -> dict[str, Any]:
+        rows = self.variant_rows(ctx)
+        out = []
+        for target in self.chosen_targets(ctx.skills):
+            ranks = []
+            for v in self.variants(ctx.skills):
+                if v.skill == target:
+                    label = self.at(ctx, v, self.alpha, ctx.skills).label
+                    ranks.append({"rank": v.rank, "vector": v.name, "label": label,
+                                  **vector_norms(ctx.vector(v.name, ctx.where(self))), **rows[label]})
+            out.append({"target": target, "alpha": self.alpha, "baseline": self.baseline_counts(ctx, target),
+                        "ranks": ranks})
+        return {"rank": out}
+
+    @classmethod
+    def report_sections(cls, summary) -> list:
+        from tvaudit.report.robustness import rank_sections
+
+        return rank_sections(summary.section("rank"))
