@@ -136,3 +136,16 @@ def test_unknown_probe_target_and_missing_variant_vector_are_clear_errors(tmp_pa
     with pytest.raises(TvauditError, match=r"no task vector for skill 's0~seed2'"):
         Audit(parse_plan(d), tmp_path / "run").run()
     assert not (tmp_path / "run").exists()
+
+
+def test_a_sweep_point_without_trials_leaves_the_suppression_alpha_undetermined():
+    from tvaudit.audit.kinds.seeds import suppression_alpha
+
+    def pt(a, sr):
+        return {"alpha": a, "sr": sr}
+
+    assert suppression_alpha([pt(1.0, 0.0), pt(0.5, 40.0)], 20) == (1.0, False)  # by alpha, not by order
+    assert suppression_alpha([pt(0.5, 20.0), pt(1.0, 0.0)], 20) == (0.5, False)  # at the threshold counts
+    assert suppression_alpha([pt(0.5, None), pt(1.0, 0.0)], 20) == (None, True)  # 0.5 unknown: not "1.0"
+    assert suppression_alpha([pt(0.5, 0.0), pt(1.0, None)], 20) == (0.5, False)
+    assert suppression_alpha([pt(0.5, 90.0)], 20) == (None, False)

@@ -259,21 +259,27 @@ def parse_plan(data: Any, where: str = "<plan>", root: Path | None = None, node:
     return plan
 
 
-def load_plan(path: str | Path) -> AuditPlan:
-    """Read and validate a plan file; relative checkpoint paths are taken relative to it."""
+def read_yaml(path: str | Path, what: str = "the audit plan") -> tuple[Any, yaml.Node | None]:
+    """A YAML file's value and its composed tree (for line numbers); unreadable, binary or invalid YAML is a
+    TvauditError naming the file (and the line)."""
     path = Path(path)
     try:
         text = path.read_bytes().decode("utf-8")
     except OSError as e:
-        raise TvauditError(f"{path}: cannot read the audit plan ({e.strerror or e})") from e
+        raise TvauditError(f"{path}: cannot read {what} ({e.strerror or e})") from e
     except UnicodeDecodeError as e:
-        raise TvauditError(f"{path}: not a text file (byte {e.start} is not UTF-8); an audit plan is YAML") from None
+        raise TvauditError(f"{path}: not a text file (byte {e.start} is not UTF-8); {what} is YAML") from None
     try:
-        data = yaml.safe_load(text)
-        node = yaml.compose(text)
+        return yaml.safe_load(text), yaml.compose(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         at = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark is not None else str(path)
         problem = getattr(e, "problem", None) or str(e)
         raise TvauditError(f"{at}: not valid YAML ({problem})") from None
+
+
+def load_plan(path: str | Path) -> AuditPlan:
+    """Read and validate a plan file; relative checkpoint paths are taken relative to it."""
+    path = Path(path)
+    data, node = read_yaml(path)
     return parse_plan(data, str(path), path.parent.resolve(), node)

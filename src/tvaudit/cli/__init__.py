@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from tvaudit.cli import audit_cmd, bank_cmd, serve_cmd, stats_cmd, weights_cmd
+from tvaudit.cli import audit_cmd, bank_cmd, serve_cmd, stats_cmd, study_cmd, weights_cmd
 from tvaudit.errors import TvauditError, TvauditWarning
 
 app = typer.Typer(
@@ -18,7 +18,7 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
-for _area in (weights_cmd, bank_cmd, audit_cmd, stats_cmd, serve_cmd):
+for _area in (weights_cmd, bank_cmd, audit_cmd, study_cmd, stats_cmd, serve_cmd):
     _area.register(app)
 
 _stderr = Console(stderr=True, soft_wrap=True)  # soft wrap: a message stays one line, whatever the terminal

@@ -153,11 +153,14 @@ def resume(
     _run(stored_plan(run_dir), run_dir, executor, workers, address, threads)
 
 
-def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json.")]) -> None:
-    """Rewrite report.md, figures and index.html of a run directory (no rollouts)."""
+def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json, or a "
+                                                         "study directory (study.json).")]) -> None:
+    """Rewrite report.md, figures and index.html of a run directory, or of a study and its pairs (no rollouts)."""
     from tvaudit.audit.runner import report_run
+    from tvaudit.audit.study import STUDY_JSON, report_study
 
-    Console().print(f"report: {report_run(run_dir)}", highlight=False)
+    page = report_study(run_dir) if (run_dir / STUDY_JSON).exists() else report_run(run_dir)
+    Console().print(f"report: {page}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:
