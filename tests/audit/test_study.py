@@ -90,6 +90,15 @@ def test_a_bad_executor_is_refused_before_the_study_directory_is_written(tmp_pat
     assert not (tmp_path / "out").exists() and not (tmp_path / "cache" / "banks").exists()
 
 
+def test_report_of_an_unfinished_study_says_rerun(tmp_path):
+    (tmp_path / "study.json").write_text(json.dumps({"schema": "tvaudit.study/1", "complete": False, "tally": None}))
+    proc = cli("report", tmp_path, check=False)
+    assert proc.returncode == 2 and "the study is not finished" in proc.stderr and "tvaudit study" in proc.stderr
+    (tmp_path / "study.json").write_text("{}")
+    proc = cli("report", tmp_path, check=False)
+    assert proc.returncode == 2 and "is not a tvaudit study record" in proc.stderr
+
+
 @pytest.mark.slow
 def test_the_flow_head_study_gives_identical_stores_on_one_and_two_workers(tmp_path, cache):
     plan = load_study(study_file(tmp_path))

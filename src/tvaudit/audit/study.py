@@ -206,7 +206,7 @@ def load_study(path: str | Path) -> Study:
 def report_study(study_dir: str | Path) -> Path:
     """Rewrite every pair's report and the combined report of a finished study (no rollouts)."""
     study_dir = Path(study_dir)
-    study = read_study_json(study_dir / STUDY_JSON)
+    study = read_study_json(study_dir / STUDY_JSON, finished=True)
     for pair in study["pairs"]:
         report_run(study_dir / pair["run_dir"])
     return write_study_report(study_dir)

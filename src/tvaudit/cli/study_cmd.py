@@ -30,7 +30,7 @@ def study(
     from tvaudit.audit.study import Study, StudyPlan, load_study
     from tvaudit.cli.stats_cmd import _rich
     from tvaudit.paths import cache_dir
-    from tvaudit.report.study import tally_table
+    from tvaudit.report.study import tally_brief
 
     plan = load_study(plan_file) if plan_file is not None else Study(StudyPlan(), "default study")
     study_dir = study_dir or cache_dir() / "runs" / plan.plan.name
@@ -45,7 +45,7 @@ def study(
         console.print(f"\n[yellow]interrupted[/]: every finished episode is stored under {study_dir}; rerun the same "
                       "command to resume", highlight=False)
         sys.exit(130)
-    console.print(_rich(tally_table(record["tally"]), "Cross-architecture tally"))
+    console.print(_rich(tally_brief(record["tally"]), "Cross-architecture tally (full table in the report)"))
     console.print(f"done in {time.perf_counter() - t0:.0f} s; report: {study_dir / 'index.html'}", highlight=False)
 
 

@@ -35,7 +35,8 @@ TALLY_NOTE = ("Regime counts over each pair's negation matrix at the matrix alph
               "sweep's selected alphas, [min, max] (targets with one).")
 
 
-def read_study_json(path: Path) -> dict[str, Any]:
+def read_study_json(path: Path, finished: bool = False) -> dict[str, Any]:
+    """study.json, checked to be one (and, with `finished`, of a study whose every pair is audited)."""
     try:
         data = json.loads(path.read_bytes())
     except OSError as e:
@@ -44,15 +45,15 @@ def read_study_json(path: Path) -> dict[str, Any]:
         raise TvauditError(f"{path}: not a tvaudit study record ({e})") from None
     if not isinstance(data, dict) or data.get("schema") != STUDY_SCHEMA:
         raise TvauditError(f"{path} is not a tvaudit study record (schema {STUDY_SCHEMA})")
+    if finished and not data.get("complete"):
+        raise TvauditError(f"{path.parent}: the study is not finished (its pairs are still being audited, or it was "
+                           "interrupted); rerun the same `tvaudit study` command to resume it")
     return data
 
 
 def read_study(study_dir: Path) -> tuple[dict[str, Any], list[tuple[dict[str, Any], Summary]]]:
     """study.json and each pair's summary; the recorded tally must be the summaries' own."""
-    study = read_study_json(study_dir / STUDY_JSON)
-    if not study.get("complete"):
-        raise TvauditError(f"{study_dir}: the study is not finished (its pairs are still being audited, or it was "
-                           "interrupted); rerun the same `tvaudit study` command to resume it")
+    study = read_study_json(study_dir / STUDY_JSON, finished=True)
     pairs = []
     for pair, row in zip(study["pairs"], study["tally"], strict=True):
         summary, _ = load_summary(study_dir / pair["run_dir"])
@@ -81,6 +82,15 @@ def tally_table(rows: Sequence[Mapping[str, Any]]) -> Table:
              f"{_pct(r['offdiag_mean'])} ({r['offdiag_cells']})", _pct(r["separation_cr_mean"]),
              _spread(r["heldout_cr"], ".1f", True), _spread(r["alpha_star"], "g", False), "yes" if r["any_separation"] else "no"]
             for r in rows]
+    return header, body
+
+
+def tally_brief(rows: Sequence[Mapping[str, Any]]) -> Table:
+    """The tally in fewer columns (a terminal): regime counts as separation/resistant/collapse/non-diagnostic."""
+    header = ["Pair", "Sep/res/coll/non-diag", "Off-diag %", "Sep CR %", "Held-out CR %", "alpha*"]
+    body = [[f"{r['head']}/{r['suite']}", "/".join(str(r["regime_counts"][g.name]) for g in REGIMES),
+             _pct(r["offdiag_mean"]), _pct(r["separation_cr_mean"]), _spread(r["heldout_cr"], ".1f", True),
+             _spread(r["alpha_star"], "g", False)] for r in rows]
     return header, body
 
 
