@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from tvaudit.cli.audit_cmd import ThreadsOpt, WorkersOpt, _Bar
+from tvaudit.cli.audit_cmd import WorkersOpt, _Bar
 
 
 def study(
@@ -23,7 +23,8 @@ def study(
                             "the cache's runs/<name>.")] = None,
     executor: Annotated[str, typer.Option("--executor", help="Where episodes run: local, process or ray.")] = "process",
     workers: WorkersOpt = None,
-    threads: ThreadsOpt = 1,
+    threads: Annotated[int, typer.Option("--threads", help="torch threads per rollout worker (the embedded policies "
+                                                           "are small: 1 is fastest).")] = 1,
 ) -> None:
     """Build (or reuse) each pair's bank and expert variants, audit every pair (a rerun resumes), and write
     study.json and the combined report: the tally, the matrices side by side, the seed and rank probes."""
