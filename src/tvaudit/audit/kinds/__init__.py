@@ -55,4 +55,6 @@ from tvaudit.audit.kinds import (  # noqa: E402,F401
     path,
     unlearn,
     relearn,
+    seeds,
+    rank,
 )
