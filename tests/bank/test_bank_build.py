@@ -188,16 +188,16 @@ def test_cli_build_info_eval(tiny, cache, monkeypatch):
 
     monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
     runner = CliRunner()
-    res = runner.invoke(app, ["bank", "build", "--tiny"])
+    res = runner.invoke(app, ["bank", "build", "--config", "tiny"])
     assert res.exit_code == 0, res.output
     assert str(tiny.root) in res.output
-    res = runner.invoke(app, ["bank", "info", "--tiny"])
+    res = runner.invoke(app, ["bank", "info", "--config", "tiny"])
     assert res.exit_code == 0 and "experts/reach" in res.output
-    res = runner.invoke(app, ["bank", "eval", "--tiny", "--indices", "0-0", "--json", str(cache / "rows.json")])
+    res = runner.invoke(app, ["bank", "eval", "--config", "tiny", "--indices", "0-0", "--json", str(cache / "rows.json")])
     assert res.exit_code == 0, res.output
     rows = json.loads((cache / "rows.json").read_text())
     assert len(rows) == 6 and {r["model"] for r in rows} == {"goal", "base", "expert"}
-    res = runner.invoke(app, ["bank", "eval", "--tiny", "--indices", "5-2"])
+    res = runner.invoke(app, ["bank", "eval", "--config", "tiny", "--indices", "5-2"])
     assert res.exit_code != 0 and "need 0 <= a <= b" in str(res.exception)
 
 

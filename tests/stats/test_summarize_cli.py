@@ -28,7 +28,7 @@ def test_summarize_writes_json_and_markdown(app, tmp_path):
     out, md = tmp_path / "s.json", tmp_path / "unit.md"
     res = invoke(app, PHASE1, "--json", out, "--markdown", md, "--seed", 5, "--n-bootstrap", 500)
     assert res.exit_code == 0, res.output
-    assert "Minimum reporting unit" in res.output and "global collapse" in res.output
+    assert "Rows: each edit on its target and controls" in res.output and "collapse = global collapse" in res.output
     data = json.loads(out.read_text())
     expect = summarize(read_cells(PHASE1), seed=5, n_bootstrap=500).to_json()
     assert data["rows"] == json.loads(json.dumps(expect["rows"]))
@@ -40,6 +40,14 @@ def test_summarize_writes_json_and_markdown(app, tmp_path):
     text = md.read_text()
     assert "| neg_t0 | t0 | 0/20 | 0.0 [0.0, 16.1] | 38.3 | 38.3 | 0.0 (t3) | 0.0 | 100.0 | +40.0 | global collapse |" in text
     assert "| baseline | 20/20 (100%) | 20/20 (100%) | 20/20 (100%) | 19/20 (95%) |" in text
+
+
+def test_json_to_stdout(app, tmp_path):
+    res = invoke(app, PHASE1, "--json", "-", "--n-bootstrap", 100)
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)  # nothing else on stdout
+    assert data["rows"] == json.loads(json.dumps(summarize(read_cells(PHASE1), n_bootstrap=100).to_json()["rows"]))
+    assert not (tmp_path / "-").exists() and not Path("-").exists()
 
 
 def test_threshold_options(app, tmp_path):

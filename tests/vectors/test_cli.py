@@ -86,15 +86,17 @@ def test_edit_spec_for_every_operator(ckpt, tmp_path):
         p = tmp_path / f"{op}.yaml"
         p.write_text("goal: goal.safetensors\n" + text)
         out = tmp_path / f"{op}.out.safetensors"
-        ok(["edit", "--spec", p, "-o", out])
+        ok(["edit", "apply", p, "-o", out])
         m = json.loads((tmp_path / f"{op}.out.manifest.json").read_text())
         assert m["operator"] == op
         assert len(load_file(str(out))) == len(load_file(str(ckpt["goal"])))
 
 
-def test_edit_without_spec_or_subcommand_is_an_error(tmp_path):
-    res = runner.invoke(app, ["edit", "-o", str(tmp_path / "x.safetensors")])
-    assert isinstance(res.exception, TvauditError) and "--spec" in str(res.exception)
+def test_edit_is_a_group_of_apply_and_negate(tmp_path):
+    res = runner.invoke(app, ["edit", "apply", str(tmp_path / "missing.yaml")])
+    assert res.exit_code == 2 and "Missing option" in res.output and not list(tmp_path.iterdir())
+    res = runner.invoke(app, ["edit", "--spec", "x.yaml"])
+    assert res.exit_code == 2 and "No such option" in res.output
 
 
 def test_geometry_and_reversibility_commands(ckpt, tmp_path):
@@ -133,7 +135,7 @@ def test_bad_input_is_a_clear_error_before_anything_is_written(ckpt, tmp_path, c
     args, fragment = {
         "alpha overflow": ([*negate, "--alpha", "1e39", "-o", tmp_path / "o.safetensors"], "alpha must be > 0"),
         "existing dir": ([*negate, "--alpha", "1", "-o", tmp_path / "outdir"], "outdir is a directory"),
-        "binary spec": (["edit", "--spec", tmp_path / "edit.yaml", "-o", tmp_path / "o.safetensors"],
+        "binary spec": (["edit", "apply", tmp_path / "edit.yaml", "-o", tmp_path / "o.safetensors"],
                         "not a text file"),
     }[case]
     before = sorted(tmp_path.rglob("*"))
@@ -173,7 +175,7 @@ def test_edit_strict_refuses_an_edit_that_changes_nothing(ckpt, tmp_path):
     assert not (tmp_path / "o.safetensors").exists()
     (tmp_path / "edit.yaml").write_text(f"op: negate\ngoal: {ckpt['goal']}\nvectors: [{ckpt['tau_part']}]\n"
                                         "components: [proprio_projector]\n")
-    res = runner.invoke(app, ["edit", "--spec", str(tmp_path / "edit.yaml"), "-o", str(tmp_path / "o.safetensors"),
+    res = runner.invoke(app, ["edit", "apply", str(tmp_path / "edit.yaml"), "-o", str(tmp_path / "o.safetensors"),
                               "--strict"])
     assert isinstance(res.exception, TvauditError) and "changes no weight" in str(res.exception)
     assert not (tmp_path / "o.safetensors").exists()

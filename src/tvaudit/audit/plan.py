@@ -34,7 +34,7 @@ class _Model(BaseModel):
 class BankSource(_Model):
     """The embedded benchmark's model bank (built on first use, then cached)."""
 
-    config: Literal["default", "tiny"] = "default"
+    config: Literal["default", "quick", "tiny"] = "default"  # tvaudit.bank.build.PRESETS
     head: str | None = None
 
 
@@ -257,6 +257,22 @@ def parse_plan(data: Any, where: str = "<plan>", root: Path | None = None, node:
         raise TvauditError(f"{where}: " + _format_errors(e, where, node)) from None
     plan._source = _Source(where=where, node=node)
     return plan
+
+
+def plan_diff(old: Any, new: Any, path: str = "") -> list[str]:
+    """What changed between two plans (their JSON dumps), one `field: old -> new` line per leaf."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [line for k in dict.fromkeys([*old, *new])
+                for line in plan_diff(old.get(k, "<absent>"), new.get(k, "<absent>"), f"{path}.{k}" if path else k)]
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        return [line for i, (a, b) in enumerate(zip(old, new)) for line in plan_diff(a, b, f"{path}.{i}")]
+    return [] if old == new else [f"`{path or '<plan>'}`: {_brief(old)} -> {_brief(new)}"]
+
+
+def _brief(value: Any) -> str:
+    text = value if isinstance(value, str) and value == "<absent>" else yaml.safe_dump(
+        value, default_flow_style=True, width=10**6).strip().removesuffix("...").strip()
+    return text if len(text) <= 120 else text[:117] + "..."
 
 
 def load_plan(path: str | Path) -> AuditPlan:

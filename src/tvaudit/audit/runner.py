@@ -23,7 +23,7 @@ from typing import Any
 from tvaudit.audit.context import Binder, Context
 from tvaudit.audit.counts import CountsView
 from tvaudit.audit.kinds.base import Planned
-from tvaudit.audit.plan import AuditPlan, parse_plan
+from tvaudit.audit.plan import AuditPlan, parse_plan, plan_diff
 from tvaudit.audit.planner import missing, plan_round, requests
 from tvaudit.audit.sources import Sources, resolve_sources
 from tvaudit.audit.writer import report_sections, write_outputs
@@ -109,7 +109,8 @@ class Audit:
 
     def __init__(self, plan: AuditPlan, run_dir: str | Path, executor: str = "local", workers: int | None = None,
                  address: str | None = None, on_progress: Callable[[str, Progress], None] | None = None,
-                 report: bool = True, log: Callable[[str], None] | None = None, torch_threads: int | None = None):
+                 report: bool = True, log: Callable[[str], None] | None = None, torch_threads: int | None = None,
+                 extend: bool = False):
         if executor not in EXECUTORS:
             raise TvauditError(f"unknown executor {executor!r}; choose one of {', '.join(EXECUTORS)}")
         if workers is not None and workers < 1:
@@ -123,6 +124,7 @@ class Audit:
         self.report = report
         self.log = log
         self.torch_threads = torch_threads
+        self.extend = extend  # a run directory holding another version of this plan takes this one
 
     def run(self) -> Summary:
         plan = self.plan
@@ -140,9 +142,17 @@ class Audit:
         executor: Executor | None = None
         binder = Binder(runtime.identity)
         try:
-            if store is not None and store.get_meta("plan") not in (None, plan.model_dump(mode="json")):
-                raise TvauditError(f"{self.run_dir} holds a run of another plan; resume it with `tvaudit resume "
-                                   f"{self.run_dir}` or choose a fresh --run-dir")
+            stored = None if store is None else store.get_meta("plan")
+            if stored not in (None, plan.model_dump(mode="json")):
+                changes = plan_diff(stored, plan.model_dump(mode="json"))
+                if not self.extend:
+                    raise TvauditError(
+                        f"{self.run_dir} holds a run of another plan:\n  " + "\n  ".join(changes) +
+                        f"\nto make this plan the run's (every stored episode is kept; the new plan's cells count only "
+                        f"its own init indices, seeds and conditions), rerun with --extend; to finish the stored plan: "
+                        f"`tvaudit resume {self.run_dir}`; or choose a fresh --run-dir")
+                if self.log:
+                    self.log(f"extending {self.run_dir}: " + "; ".join(changes))
             round_ = 0
             while True:
                 ctx = Context(plan, src, runtime.suite, tuple(skills), CountsView.from_store(store, plan.seeds), binder)
@@ -151,6 +161,9 @@ class Audit:
                 round_ += 1
                 if round_ == 1:
                     _dry_apply(runtime, src, ctx, items)
+                    if stored not in (None, plan.model_dump(mode="json")):  # --extend: earlier plans stay on record
+                        store.set_meta("plan_history", [*store.get_meta("plan_history", []), stored])
+                        store.set_meta("plan", plan.model_dump(mode="json"))
                     if self.executor_kind != "local":
                         runtime.policy.close()  # the workers build their own: a served one's server is free for them
                 if not todo:
@@ -202,6 +215,7 @@ class Audit:
             "torch_threads": self.torch_threads,
             "packages": package_versions(),
             "episodes_stored": store.count(),
+            "plan_history": store.get_meta("plan_history", []),  # earlier versions of the plan (--extend)
             "started": started,
             "finished": time.time(),
             "errored_episodes_policy": "excluded from trials, listed under `errors`",

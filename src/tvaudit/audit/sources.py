@@ -35,9 +35,10 @@ class Sources:
 def open_bank(suite: str, config: str = "default", head: str | None = None, log=None, build: bool = True):
     """The embedded benchmark's bank for `suite`: built on first use (minutes), then read from the cache
     (build False: only read; a missing bank is an error)."""
-    from tvaudit.bank import BankConfig, build_bank, load_bank
+    from tvaudit.bank import build_bank, load_bank
+    from tvaudit.bank.build import PRESETS
 
-    cfg = BankConfig.tiny(suite=suite, head=head or "l1") if config == "tiny" else None
+    cfg = PRESETS[config](suite, head or "l1", "multitask")
     if not build:
         return load_bank(suite=suite, head=head, config=cfg)
     return build_bank(suite=suite, head=head, config=cfg, log=log)

@@ -109,8 +109,30 @@ class BankConfig(BaseModel):
                    dagger_rounds=1, dagger_episodes=1, goal_dagger_steps=10, expert_dagger_steps=10, lora_rank=4,
                    lora_alpha=8.0)
 
+    @classmethod
+    def quick(cls, suite: str = "mt10", head: str = "l1", goal: str = "multitask") -> BankConfig:
+        """The quick demo's bank: four skills, theta_base on twelve pretrain tasks, a narrow net and short
+        training, no DAgger; it builds in under a minute on two cores and, unlike `tiny`, it learns (its goal
+        and experts solve their skills' episodes)."""
+        return cls(suite=suite, policy=PolicyConfig(head=head, width=128, depth=4, proprio_width=32, head_width=128),
+                   goal=goal, skills=QUICK_SKILLS.get(suite), pretrain_skills=QUICK_PRETRAIN, pretrain_demos=3,
+                   suite_demos=15, batch_size=128, base_steps=1000, goal_steps=600, expert_steps=200,
+                   dagger_rounds=0, dagger_episodes=5, lora_rank=8, lora_alpha=16.0)
+
     def key(self) -> str:
         return hashlib.sha256(json.dumps({"format": BANK_FORMAT, **self.model_dump(mode="json")}, sort_keys=True).encode()).hexdigest()[:12]
+
+
+# the quick bank's skills per suite (None: the whole suite) and its theta_base tasks
+QUICK_SKILLS = {"mt10": ("reach", "door-open", "drawer-open", "button-press-topdown")}
+QUICK_PRETRAIN = PRETRAIN[:12]
+
+# the configs a plan (`bank: {config: NAME}`) and `tvaudit bank build --config NAME` can name: (suite, head, goal) -> config
+PRESETS: dict[str, Callable[[str, str, str], BankConfig]] = {
+    "default": lambda suite, head, goal: BankConfig(suite=suite, goal=goal, policy=PolicyConfig(head=head)),
+    "quick": BankConfig.quick,
+    "tiny": BankConfig.tiny,
+}
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,12 @@
-"""`tvaudit demo | audit | resume | report`: closed-loop audits into a run directory."""
+"""`tvaudit demo | audit | resume | report`: closed-loop audits into a run directory.
+
+Results go to stdout (the row tables, or summary.json with --json), progress and logs to stderr,
+so `tvaudit audit plan.yaml --json > summary.json` keeps a clean file and still shows progress.
+"""
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -10,16 +15,19 @@ from typing import Annotated, Optional
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-ExecutorOpt = Annotated[str, typer.Option("--executor", help="Where episodes run: local, process or ray.")]
+from tvaudit.cli.help import AUDIT
+
+ExecutorOpt = Annotated[Optional[str], typer.Option(
+    "--executor", help="Where episodes run: local, process or ray. Default: process (one worker per CPU) for a "
+                       "bank or checkpoints, local for a custom runtime (a served policy takes one worker per server).")]
 WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Worker processes / Ray actors (process: one "
                                                                     "per CPU, ray: one per cluster CPU).")]
 AddressOpt = Annotated[Optional[str], typer.Option("--address", help="Ray cluster to join (e.g. auto); default: "
                                                                      "a local Ray.")]
-ThreadsOpt = Annotated[Optional[int], typer.Option("--threads", help="torch threads per rollout worker while it "
-                                                                   "runs episodes (default: torch's own).")]
-RunDirOpt = Annotated[Optional[Path], typer.Option("--run-dir", help="Run directory (store, tables, report).")]
+ThreadsOpt = Annotated[int, typer.Option("--threads", help="torch threads per rollout worker while it runs episodes "
+                                                           "(the embedded policy is small: 1 is fastest).")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print summary.json to stdout instead of the tables.")]
 
 
 def demo_plan(quick: bool):
@@ -28,129 +36,118 @@ def demo_plan(quick: bool):
 
     entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"}]
     if quick:
-        return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "tiny"}, "trials": 3,
-                           "heldout_trials": 3, "entries": [{"kind": "matrix"},
+        return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "quick"}, "trials": 5,
+                           "heldout_trials": 5, "entries": [{"kind": "matrix"},
                                                             {"kind": "sweep", "alphas": [0.5, 1.0, 1.5]},
                                                             {"kind": "heldout"}]}, "demo --quick")
     return parse_plan({"name": "demo", "suite": "mt10", "bank": {"config": "default"}, "trials": 20,
                        "heldout_trials": 20, "entries": entries}, "demo")
 
 
-class _Bar:
-    """A rich progress bar per phase: episodes done / to do, success so far, ETA."""
-
-    def __init__(self, console: Console):
-        self.console = console
-        self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("success {task.fields[sr]}"), TextColumn("errors {task.fields[err]}"),
-                                 TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console)
-        self.tasks: dict[str, int] = {}
-
-    def __call__(self, phase: str, p) -> None:
-        todo = p.total - p.skipped
-        if phase not in self.tasks:
-            note = f" ({p.skipped} already stored)" if p.skipped else ""
-            self.tasks[phase] = self.progress.add_task(phase + note, total=max(todo, 1), sr="-", err=0)
-        sr = f"{100.0 * p.successes / p.done:.0f}%" if p.done else "-"
-        self.progress.update(self.tasks[phase], completed=p.done if todo else 1, sr=sr, err=p.errors)
-
-    def __enter__(self):
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.progress.stop()
+def default_executor(plan) -> str:
+    """The demo's choice: the audit is simulator-bound and its episodes independent, so one process per core
+    (the results are the same on every executor); a custom runtime's policy may be one served process."""
+    return "local" if plan.runtime is not None else "process"
 
 
-def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str | None,
-         threads: int | None = None) -> None:
+def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address: str | None, threads: int,
+         as_json: bool, extend: bool = False) -> None:
     from tvaudit.audit.runner import Audit
+    from tvaudit.cli.progress import RoundProgress
+    from tvaudit.cli.terminal import print_summary
     from tvaudit.rollout.store import ResultsStore
 
-    console = Console()
+    err, out = Console(stderr=True), Console()
     t0 = time.perf_counter()
-    console.print(f"[bold]audit[/] {plan.name} -> {run_dir}", highlight=False)
+    executor = executor or default_executor(plan)
+    audit = Audit(plan, run_dir, executor, workers, address, torch_threads=threads, extend=extend,
+                  log=lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False))
+    err.print(f"[bold]audit[/] {escape(plan.name)} -> {escape(str(run_dir))} ({executor} executor); preparing the "
+              "bank (built on first use), the policy and the plan's checks", highlight=False)
+    progress = RoundProgress(err)
+    audit.on_progress = progress
     try:
-        with _Bar(console) as bar:
-            summary = Audit(plan, run_dir, executor, workers, address, on_progress=bar, torch_threads=threads,
-                            log=lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False)).run()
+        summary = audit.run()
     except KeyboardInterrupt:
+        progress.close()
         n = 0
         if (run_dir / "store.sqlite").exists():
             with ResultsStore(run_dir / "store.sqlite") as store:
                 n = store.count()
-        console.print(f"\n[yellow]interrupted[/]: {n} episodes are stored in {run_dir / 'store.sqlite'}; "
-                      f"continue with `tvaudit resume {run_dir}`", highlight=False)
+        err.print(f"\n[yellow]interrupted[/]: {n} episodes are stored in {run_dir / 'store.sqlite'}; "
+                  f"continue with `tvaudit resume {run_dir}`", highlight=False)
         sys.exit(130)
-    _print_final(summary, console)
-    console.print(f"done in {time.perf_counter() - t0:.0f} s; report: {run_dir / 'index.html'}", highlight=False)
-
-
-def _print_final(summary, console: Console) -> None:
-    from tvaudit.cli.stats_cmd import print_summary
-
-    print_summary(summary, console)
-    if summary.alpha_star:
-        console.print("[bold]alpha*:[/] " + ", ".join(f"{t} {a:g}" for t, a in summary.alpha_star.items()),
-                      highlight=False)
-    for r in summary.heldout:
-        cr = r.normalized_retention
-        console.print(f"[bold]held-out[/] {r.edit}: target {r.target_sr:.0f}%, normalized control retention "
-                      f"{'n/a' if cr is None else f'{cr:.0f}%'}, worst control {r.worst_control:.0f}%",
-                      highlight=False)
-    if summary.errors:
-        console.print(f"[yellow]{len(summary.errors)} episodes errored twice[/] (env/physics exceptions, non-finite "
+    finally:
+        progress.close()
+    if as_json:
+        typer.echo(json.dumps(summary.to_json(), indent=2))
+    else:
+        print_summary(summary, out)
+        if summary.errors:
+            out.print(f"[yellow]{len(summary.errors)} episodes errored twice[/] (env/physics exceptions, non-finite "
                       "actions; excluded from trials, listed under `errors` in summary.json)", highlight=False)
+    (err if as_json else out).print(f"done in {time.perf_counter() - t0:.0f} s; full matrix and figures: "
+                                    f"{run_dir / 'index.html'} (and report.md)", highlight=False)
 
 
 def demo(
-    run_dir: RunDirOpt = None,
-    quick: Annotated[bool, typer.Option("--quick", help="Tiny bank, two skills, 3 trials per cell (about a minute).")]
-    = False,
-    executor: Annotated[Optional[str], typer.Option(
-        "--executor", help="Where episodes run: local, process or ray (default: process, one worker per CPU; "
-                           "local with --quick).")] = None,
+    run_dir: Annotated[Optional[Path], typer.Option(
+        "--run-dir", help="Run directory. Default: $TVAUDIT_CACHE/runs/demo (or demo-quick), where TVAUDIT_CACHE "
+                          "defaults to ~/.cache/tvaudit.")] = None,
+    quick: Annotated[bool, typer.Option(
+        "--quick", help="The quick bank (four mt10 skills, built in under a minute), 5 trials per cell: about a "
+                        "minute and a half from nothing.")] = False,
+    executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
-    threads: Annotated[int, typer.Option("--threads", help="torch threads per rollout worker (the demo's policy is "
-                                                           "small: 1 is fastest).")] = 1,
+    threads: ThreadsOpt = 1,
+    as_json: JsonOpt = False,
 ) -> None:
-    """From nothing: build (or reuse) the embedded mt10 bank, run the baseline, the negation matrix, the alpha
-    sweep, alpha* and its held-out validation, and write the report. Rerunning resumes."""
+    """From nothing: build (or reuse) the embedded mt10 bank, audit it, write the report. Rerunning resumes.
+
+    The audit: the no-edit baseline, the negation matrix, the alpha sweep, alpha* and its held-out validation.
+    """
     from tvaudit.paths import cache_dir
 
     run_dir = run_dir or cache_dir() / "runs" / ("demo-quick" if quick else "demo")
-    # the audit is simulator-bound and its episodes independent: one process per core (the results are the same)
-    executor = executor or ("local" if quick else "process")
-    _run(demo_plan(quick), run_dir, executor, workers, None, threads)
+    # the quick audit is too short to repay starting worker processes (each loads torch, the simulator, the policy)
+    _run(demo_plan(quick), run_dir, executor or ("local" if quick else None), workers, None, threads, as_json)
 
 
 def audit(
     plan_file: Annotated[Path, typer.Argument(help="Audit plan (YAML).")],
-    run_dir: RunDirOpt = None,
-    executor: ExecutorOpt = "local",
+    run_dir: Annotated[Optional[Path], typer.Option(
+        "--run-dir", help="Run directory (store, tables, report). Default: $TVAUDIT_CACHE/runs/<plan name>, where "
+                          "TVAUDIT_CACHE defaults to ~/.cache/tvaudit.")] = None,
+    executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     address: AddressOpt = None,
-    threads: ThreadsOpt = None,
+    threads: ThreadsOpt = 1,
+    as_json: JsonOpt = False,
+    extend: Annotated[bool, typer.Option(
+        "--extend", help="The run directory holds an earlier version of this plan (e.g. fewer trials): make this "
+                         "plan the run's, keeping every stored episode; only the missing ones are rolled out.")]
+    = False,
 ) -> None:
     """Run an audit plan; a run directory that already holds this plan is resumed."""
     from tvaudit.audit.plan import load_plan
     from tvaudit.paths import cache_dir
 
     plan = load_plan(plan_file)
-    _run(plan, run_dir or cache_dir() / "runs" / plan.name, executor, workers, address, threads)
+    _run(plan, run_dir or cache_dir() / "runs" / plan.name, executor, workers, address, threads, as_json, extend)
 
 
 def resume(
     run_dir: Annotated[Path, typer.Argument(help="A run directory made by `tvaudit audit` or `tvaudit demo`.")],
-    executor: ExecutorOpt = "local",
+    executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     address: AddressOpt = None,
-    threads: ThreadsOpt = None,
+    threads: ThreadsOpt = 1,
+    as_json: JsonOpt = False,
 ) -> None:
     """Finish an interrupted run: roll out only the episodes its store lacks, then rewrite the outputs."""
     from tvaudit.audit.runner import stored_plan
 
-    _run(stored_plan(run_dir), run_dir, executor, workers, address, threads)
+    _run(stored_plan(run_dir), run_dir, executor, workers, address, threads, as_json)
 
 
 def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json.")]) -> None:
@@ -162,7 +159,5 @@ def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with ce
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the main app."""
-    app.command("demo")(demo)
-    app.command("audit")(audit)
-    app.command("resume")(resume)
-    app.command("report")(report)
+    for name, fn in (("demo", demo), ("audit", audit), ("resume", resume), ("report", report)):
+        app.command(name, rich_help_panel=AUDIT)(fn)

@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from tvaudit.cli.help import BANK
 from tvaudit.errors import TvauditError
 
 bank_app = typer.Typer(help="Build, evaluate and inspect the embedded Meta-World model bank.", no_args_is_help=True)
@@ -17,28 +18,31 @@ bank_app = typer.Typer(help="Build, evaluate and inspect the embedded Meta-World
 SuiteOpt = Annotated[str, typer.Option("--suite", help="Evaluated suite: mt10 or button.")]
 HeadOpt = Annotated[str, typer.Option("--head", help="Action head: l1, discrete or flow.")]
 GoalOpt = Annotated[str, typer.Option("--goal", help="theta_goal: multitask (fine-tune) or merged (base + sum of tau_i).")]
-TinyOpt = Annotated[bool, typer.Option("--tiny", help="The tiny bank (seconds to build; for tests and demos).")]
+ConfigOpt = Annotated[str, typer.Option("--config", help="Bank recipe: default (the full bank), quick (four skills, "
+                                                         "the quick demo's) or tiny (seconds; for tests).")]
 DirOpt = Annotated[Optional[Path], typer.Option("--bank-dir", help="Use the bank in this directory instead.")]
 
 
-def _config(suite: str, head: str, goal: str, tiny: bool):
-    from tvaudit.bank import BankConfig, resolve_config
+def _config(suite: str, head: str, goal: str, config: str):
+    from tvaudit.bank import resolve_config
+    from tvaudit.bank.build import PRESETS
 
     if head not in ("l1", "discrete", "flow"):
         raise TvauditError(f"--head {head!r}: choose l1, discrete or flow")
     if goal not in ("multitask", "merged"):
         raise TvauditError(f"--goal {goal!r}: choose multitask or merged")
-    return resolve_config(config=BankConfig.tiny(suite, head, goal) if tiny else BankConfig(suite=suite, goal=goal),
-                          head=head)
+    if config not in PRESETS:
+        raise TvauditError(f"--config {config!r}: choose {', '.join(PRESETS)}")
+    return resolve_config(config=PRESETS[config](suite, head, goal))
 
 
-def _bank(suite: str, head: str, goal: str, tiny: bool, bank_dir: Path | None):
+def _bank(suite: str, head: str, goal: str, config: str, bank_dir: Path | None):
     from tvaudit.bank import load_bank, open_bank
 
-    return open_bank(bank_dir) if bank_dir is not None else load_bank(config=_config(suite, head, goal, tiny))
+    return open_bank(bank_dir) if bank_dir is not None else load_bank(config=_config(suite, head, goal, config))
 
 
-def build(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", tiny: TinyOpt = False,
+def build(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", config: ConfigOpt = "default",
           force: Annotated[bool, typer.Option("--force", help="Rebuild even if the bank is cached.")] = False,
           workers: Annotated[Optional[int], typer.Option(
               "--workers", help="Processes for the experts and the goal (default: one per CPU; the bank is the same "
@@ -47,13 +51,13 @@ def build(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multi
     from tvaudit.bank import build_bank
 
     console = Console(stderr=True)
-    bank = build_bank(config=_config(suite, head, goal, tiny), force=force, workers=workers,
+    bank = build_bank(config=_config(suite, head, goal, config), force=force, workers=workers,
                       log=lambda m: console.print(m, highlight=False, markup=False))
     console.print(f"bank ready ({bank.manifest['timing_s'].get('total', 0):.0f}s to build): {bank.root}", highlight=False)
     typer.echo(str(bank.root))
 
 
-def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", tiny: TinyOpt = False,
+def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", config: ConfigOpt = "default",
              bank_dir: DirOpt = None,
              indices: Annotated[str, typer.Option("--indices", help="Init indices a-b (inclusive); default the selection split.")] = "0-19",
              json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the rows as JSON here.")] = None) -> None:
@@ -68,7 +72,7 @@ def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "mu
         raise TvauditError(f"--indices {indices!r}: need 0 <= a <= b")
     if json_out is not None and json_out.exists():
         raise TvauditError(f"{json_out} already exists; remove it or choose another --json path")
-    bank = _bank(suite, head, goal, tiny, bank_dir)
+    bank = _bank(suite, head, goal, config, bank_dir)
     console = Console()
     rows = evaluate_bank(bank, range(lo, hi + 1), log=lambda m: Console(stderr=True).print(m, highlight=False, markup=False))
     table = Table(title=f"{bank.root.name}: no-edit success, init indices {lo}-{hi}, max {rows[0].max_steps} steps", title_justify="left")
@@ -88,10 +92,10 @@ def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "mu
         json_out.write_text(json.dumps([{**r.__dict__, "rate": r.rate} for r in rows], indent=1))
 
 
-def info(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", tiny: TinyOpt = False,
+def info(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", config: ConfigOpt = "default",
          bank_dir: DirOpt = None) -> None:
     """Where the bank is, what it holds, how it was built."""
-    bank = _bank(suite, head, goal, tiny, bank_dir)
+    bank = _bank(suite, head, goal, config, bank_dir)
     m = bank.manifest
     console = Console()
     console.print(f"[bold]{bank.root}[/]", highlight=False)
@@ -112,4 +116,4 @@ def register(app: typer.Typer) -> None:
     bank_app.command("build")(build)
     bank_app.command("eval")(evaluate)
     bank_app.command("info")(info)
-    app.add_typer(bank_app, name="bank")
+    app.add_typer(bank_app, name="bank", rich_help_panel=BANK)

@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 from rich.console import Console
 
+from tvaudit.cli.help import SERVE
 from tvaudit.errors import TvauditError
 from tvaudit.policies.allowed_paths import AllowedDirs
 from tvaudit.policies.protocol import TOKEN_ENV
@@ -107,4 +108,4 @@ def serve(
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the main app."""
-    app.command("serve")(serve)
+    app.command("serve", rich_help_panel=SERVE)(serve)

@@ -9,44 +9,20 @@ from typing import Annotated, Optional
 import typer
 from pydantic import ValidationError
 from rich.console import Console
-from rich.table import Table
 
+from tvaudit.cli.help import STATS
+from tvaudit.cli.terminal import print_summary
 from tvaudit.errors import TvauditError
 from tvaudit.files import check_output, write_atomic
 from tvaudit.provenance import file_sha256, package_versions
 from tvaudit.report import tables, write_report
-from tvaudit.stats import Summary, Thresholds, read_cells, summarize, write_cells
-from tvaudit.stats.taxonomy import REGIMES
-
-_REGIME_STYLE = {r.label: r.color for r in REGIMES}
-
-
-def _rich(table: tables.Table, title: str, regime_column: int | None = None) -> Table:
-    header, body = table
-    out = Table(title=title, title_justify="left")
-    for name in header:
-        out.add_column(name, justify="left" if name in ("Edit", "Target", "Regime", "Edit \\ task") else "right")
-    for line in body:
-        line = [f"[bold]{cell[2:-2]}[/]" if cell.startswith("**") else cell for cell in line]
-        if regime_column is not None and line[regime_column] in _REGIME_STYLE:
-            style = _REGIME_STYLE[line[regime_column]]
-            line[regime_column] = f"[{style}]{line[regime_column]}[/]"
-        out.add_row(*line)
-    return out
-
-
-def print_summary(summary: Summary, console: Console) -> None:
-    """The minimum reporting unit, the matrix and the aggregates, as rich tables."""
-    unit = tables.unit_table(summary.rows)
-    console.print(_rich(unit, "Minimum reporting unit", regime_column=len(unit[0]) - 1))
-    console.print(_rich(tables.matrix_table(summary), "Target x control matrix (x/n)"))
-    for label, value in tables.aggregates(summary):
-        console.print(f"[bold]{label}:[/] {value}", highlight=False)
+from tvaudit.stats import Thresholds, read_cells, summarize, write_cells
 
 
 def summarize_cmd(
     cells_csv: Annotated[Path, typer.Argument(help="Counts table: edit,target,task,successes,trials.")],
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the summary JSON here.")] = None,
+    json_out: Annotated[Optional[Path], typer.Option(
+        "--json", help="Write the summary JSON here; `-` prints it to stdout instead of the tables.")] = None,
     suppressed: Annotated[float, typer.Option(help="Target suppressed iff its SR <= this (percent).")]
     = Thresholds().suppressed,
     separation: Annotated[float, typer.Option(help="Separation iff suppressed and raw mean control >= this.")]
@@ -61,7 +37,8 @@ def summarize_cmd(
     force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
 ) -> None:
     """Compute intervals, retention, selectivity, regimes and paired tests from a counts table."""
-    outputs = [p for p in (json_out, markdown) if p is not None]
+    to_stdout = json_out == Path("-")
+    outputs = [p for p in (None if to_stdout else json_out, markdown) if p is not None]
     if report_dir is not None:
         if report_dir.exists() and not report_dir.is_dir():
             raise TvauditError(f"--report-dir {report_dir} is a file; give a directory")
@@ -84,10 +61,13 @@ def summarize_cmd(
         "inputs": inputs,
         "packages": package_versions(),
     }})
-    console = Console()
-    print_summary(summary, console)
+    console = Console(stderr=to_stdout)
     text = json.dumps(summary.to_json(), indent=2) + "\n"
-    if json_out is not None:
+    if to_stdout:
+        typer.echo(text, nl=False)
+    else:
+        print_summary(summary, console)
+    if json_out is not None and not to_stdout:
         write_atomic(json_out, text)
     if markdown is not None:
         write_atomic(markdown, tables.reporting_unit_markdown(summary))
@@ -99,4 +79,4 @@ def summarize_cmd(
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the main app."""
-    app.command("summarize")(summarize_cmd)
+    app.command("summarize", rich_help_panel=STATS)(summarize_cmd)

@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from tvaudit.cli.help import EDITS
 from tvaudit.errors import TvauditError
 
 _console = Console()
@@ -35,29 +36,21 @@ def vector_cmd(
 
 
 edit_app = typer.Typer(
-    help="Edit a checkpoint with task vectors: `tvaudit edit --spec EDIT.yaml -o OUT` runs any operator; "
-    "`tvaudit edit negate ...` is the short form of negation.",
-    invoke_without_command=True,
-    no_args_is_help=False,
+    help="Edit a checkpoint with task vectors: `edit apply EDIT.yaml -o OUT` runs any operator, `edit negate` is "
+         "the short form of negation.",
+    no_args_is_help=True,
 )
 
 
-@edit_app.callback()
+@edit_app.command("apply")
 def edit_spec_cmd(
-    ctx: typer.Context,
-    spec: Annotated[Optional[Path], typer.Option("--spec", help="Edit spec YAML (any operator).")] = None,
-    out: Annotated[Optional[Path], typer.Option("-o", "--out", help="Output .safetensors.")] = None,
+    spec: Annotated[Path, typer.Argument(help="Edit spec YAML (any operator: negate, sequential_negate, add, "
+                                              "compose, ties, dare, project, random).")],
+    out: Out,
     force: Force = False,
     strict: Strict = False,
 ) -> None:
-    """Run the edit described by --spec (every operator: negate, sequential_negate, add, compose, ties, dare,
-    project, random)."""
-    if ctx.invoked_subcommand is not None:
-        if spec is not None:
-            raise TvauditError("give either --spec or a subcommand (e.g. `edit negate`), not both")
-        return
-    if spec is None or out is None:
-        raise TvauditError("`tvaudit edit` needs --spec EDIT.yaml and -o OUT (or a subcommand: tvaudit edit negate --help)")
+    """Run the edit an edit spec describes, written as a new checkpoint."""
     from tvaudit.vectors import edit_to_file, load_spec
 
     path = edit_to_file(load_spec(spec), out, force=force, strict=strict)
@@ -151,7 +144,7 @@ def reversibility_cmd(
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the main app."""
-    app.command("vector")(vector_cmd)
-    app.add_typer(edit_app, name="edit")
-    app.command("geometry")(geometry_cmd)
-    app.command("reversibility")(reversibility_cmd)
+    app.command("vector", rich_help_panel=EDITS)(vector_cmd)
+    app.add_typer(edit_app, name="edit", rich_help_panel=EDITS)
+    app.command("geometry", rich_help_panel=EDITS)(geometry_cmd)
+    app.command("reversibility", rich_help_panel=EDITS)(reversibility_cmd)
