@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from tvaudit import __version__
-from tvaudit.cli import audit_cmd, bank_cmd, serve_cmd, stats_cmd, weights_cmd
+from tvaudit.cli import audit_cmd, bank_cmd, runs_cmd, serve_cmd, stats_cmd, weights_cmd
 from tvaudit.cli.help import tidy
 from tvaudit.errors import TvauditError, TvauditWarning
 
@@ -24,7 +24,7 @@ app = typer.Typer(
     add_completion=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
-for _area in (audit_cmd, stats_cmd, weights_cmd, bank_cmd, serve_cmd):
+for _area in (audit_cmd, runs_cmd, stats_cmd, weights_cmd, bank_cmd, serve_cmd):
     _area.register(app)
 
 

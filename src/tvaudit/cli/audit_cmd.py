@@ -28,6 +28,9 @@ AddressOpt = Annotated[Optional[str], typer.Option("--address", help="Ray cluste
 ThreadsOpt = Annotated[int, typer.Option("--threads", help="torch threads per rollout worker while it runs episodes "
                                                            "(the embedded policy is small: 1 is fastest).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print summary.json to stdout instead of the tables.")]
+ClipsOpt = Annotated[bool, typer.Option("--clips", help="Also replay and render a few stored episodes (the best "
+                                                       "separating target: baseline, edited, worst control) into "
+                                                       "the report (clips/).")]
 
 
 def demo_plan(quick: bool):
@@ -50,14 +53,26 @@ def default_executor(plan) -> str:
     return "local" if plan.runtime is not None else "process"
 
 
+def _clips(run_dir: Path, summary, err: Console) -> None:
+    """Render the report's clips (audit.clips) and rewrite the report with them."""
+    from tvaudit.audit.clips import render_clips
+    from tvaudit.audit.runner import report_run
+
+    replays = render_clips(run_dir, summary, log=lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False))
+    report_run(run_dir)
+    if not all(r.matches for r in replays):
+        err.print("[bold yellow]a replayed clip did not end as its stored episode[/] (its caption says so)",
+                  highlight=False)
+
+
 def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address: str | None, threads: int,
-         as_json: bool, extend: bool = False) -> None:
+         as_json: bool, extend: bool = False, clips: bool = False) -> None:
     from tvaudit.audit.runner import Audit
     from tvaudit.cli.progress import RoundProgress
     from tvaudit.cli.terminal import print_summary
     from tvaudit.rollout.store import ResultsStore
 
-    err, out = Console(stderr=True), Console()
+    err, out = Console(stderr=True, soft_wrap=True), Console()
     t0 = time.perf_counter()
     executor = executor or default_executor(plan)
     audit = Audit(plan, run_dir, executor, workers, address, torch_threads=threads, extend=extend,
@@ -79,6 +94,8 @@ def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address
         sys.exit(130)
     finally:
         progress.close()
+    if clips:
+        _clips(run_dir, summary, err)
     if as_json:
         typer.echo(json.dumps(summary.to_json(), indent=2))
     else:
@@ -101,6 +118,7 @@ def demo(
     workers: WorkersOpt = None,
     threads: ThreadsOpt = 1,
     as_json: JsonOpt = False,
+    clips: ClipsOpt = False,
 ) -> None:
     """From nothing: build (or reuse) the embedded mt10 bank, audit it, write the report. Rerunning resumes.
 
@@ -110,7 +128,8 @@ def demo(
 
     run_dir = run_dir or cache_dir() / "runs" / ("demo-quick" if quick else "demo")
     # the quick audit is too short to repay starting worker processes (each loads torch, the simulator, the policy)
-    _run(demo_plan(quick), run_dir, executor or ("local" if quick else None), workers, None, threads, as_json)
+    _run(demo_plan(quick), run_dir, executor or ("local" if quick else None), workers, None, threads, as_json,
+         clips=clips)
 
 
 def audit(
@@ -150,11 +169,16 @@ def resume(
     _run(stored_plan(run_dir), run_dir, executor, workers, address, threads, as_json)
 
 
-def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json.")]) -> None:
-    """Rewrite report.md, figures and index.html of a run directory (no rollouts)."""
+def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json.")],
+           clips: ClipsOpt = False) -> None:
+    """Rewrite report.md, figures and index.html of a run directory (no rollouts; --clips replays a few)."""
     from tvaudit.audit.runner import report_run
+    from tvaudit.report import load_summary
 
-    Console().print(f"report: {report_run(run_dir)}", highlight=False)
+    index = report_run(run_dir)  # checks the run directory against its store first
+    if clips:
+        _clips(run_dir, load_summary(run_dir)[0], Console(stderr=True))
+    Console().print(f"report: {index}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:

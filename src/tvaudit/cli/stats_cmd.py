@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -60,6 +61,7 @@ def summarize_cmd(
         "n_bootstrap": n_bootstrap,
         "inputs": inputs,
         "packages": package_versions(),
+        "finished": time.time(),
     }})
     console = Console(stderr=to_stdout)
     text = json.dumps(summary.to_json(), indent=2) + "\n"

@@ -69,6 +69,14 @@ class ClosedLoopEnv(ABC):
     def close(self) -> None:
         """Release simulator resources."""
 
+    def render(self, size: int, camera: str | None = None) -> np.ndarray | None:
+        """The current state as an RGB frame [size, size, 3] uint8, offscreen (replays render with it; call
+        envs.render.choose_gl() before MuJoCo is imported); None once the episode's simulator is gone.
+        Rendering reads the simulation and never changes it."""
+        from tvaudit.errors import TvauditError
+
+        raise TvauditError(f"{type(self).__name__} cannot render frames")
+
 
 class EnvBackend(ABC):
     name: str

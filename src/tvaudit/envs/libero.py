@@ -23,9 +23,6 @@ import builtins
 import contextlib
 import functools
 import math
-import os
-import subprocess
-import sys
 import threading
 from collections.abc import Mapping
 from pathlib import Path
@@ -34,6 +31,7 @@ import numpy as np
 from PIL import Image
 
 from tvaudit.envs.base import ClosedLoopEnv, EnvBackend, Skill, Suite
+from tvaudit.envs.render import choose_gl
 from tvaudit.errors import TvauditError
 from tvaudit.observations import AGENTVIEW, PROPRIO, PROPRIO_DIM, WRIST
 
@@ -69,25 +67,6 @@ def policy_image(camera_obs: np.ndarray, size: int) -> np.ndarray:
     if img.shape[:2] != (size, size):
         img = np.asarray(Image.fromarray(img).resize((size, size), Image.LANCZOS))
     return img
-
-
-@functools.cache
-def _egl_works() -> bool:
-    """Whether an EGL context can be made here (probed in a child, since a GL backend is fixed at import)."""
-    probe = "from mujoco.egl import GLContext; c = GLContext(8, 8); c.make_current(); c.free()"
-    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl")
-    try:
-        return subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=60).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-
-
-def choose_gl() -> str:
-    """MUJOCO_GL as set by the user, else egl where it works, else osmesa (software)."""
-    if "MUJOCO_GL" not in os.environ:
-        os.environ["MUJOCO_GL"] = "egl" if _egl_works() else "osmesa"
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
-    return os.environ["MUJOCO_GL"]
 
 
 @contextlib.contextmanager
@@ -162,14 +141,21 @@ class LiberoEnv(ClosedLoopEnv):
         images = {key: policy_image(self._render(camera), b.image_size) for key, camera in CAMERAS.items()}
         return {**images, PROPRIO: proprio_state(self._obs)}
 
-    def _render(self, camera: str) -> np.ndarray:
+    def _render(self, camera: str, size: int | None = None) -> np.ndarray:
         """What robosuite's `<camera>_image` observation would hold (its image convention applied)."""
         from robosuite.macros import IMAGE_CONVENTION
         from robosuite.utils.mjcf_utils import IMAGE_CONVENTION_MAPPING
 
-        size = self._backend.render_size
+        size = size or self._backend.render_size
         raw = self._sim.sim.render(camera_name=camera, width=size, height=size)
         return raw[:: IMAGE_CONVENTION_MAPPING[IMAGE_CONVENTION]]
+
+    def render(self, size: int, camera: str | None = None) -> np.ndarray | None:
+        """A frame of a robosuite camera (default agentview), as the policy sees it (flipped) at `size`;
+        None after the last step of an episode (its simulator is back in the pool)."""
+        if self._sim is None:
+            return None
+        return policy_image(self._render(camera or CAMERAS[AGENTVIEW], size), size)
 
     def step(self, action: np.ndarray) -> bool:
         self._check_running("step")

@@ -34,6 +34,7 @@ import numpy as np
 from tvaudit.envs.base import ClosedLoopEnv, EnvBackend, Skill, Suite
 from tvaudit.errors import TvauditError
 
+DEFAULT_CAMERA = "corner"  # the table, the arm and the object from the front corner
 META_WORLD_STEP_CAP = 500  # Meta-World's max_path_length; step 501 raises inside Meta-World
 OBS_DIM = 39
 ACTION_DIM = 4
@@ -311,6 +312,8 @@ class MetaWorldEnv(ClosedLoopEnv):
         self._obs: np.ndarray | None = None
         self._t = 0
         self.last_info: dict | None = None
+        self._renderer = None  # a mujoco.Renderer, made on the first render()
+        self._renderer_size = 0
 
     def reset(self) -> None:
         if self._sim is None:
@@ -338,7 +341,33 @@ class MetaWorldEnv(ClosedLoopEnv):
         self.last_info = info
         return bool(info["success"] == 1)
 
+    def render(self, size: int, camera: str | None = None) -> np.ndarray | None:
+        """A frame from one of Meta-World's cameras (default `corner`); the corner cameras are mounted upside
+        down, so their frames are turned. Shadows, reflections and multisampling are off: 5-10x faster."""
+        import mujoco
+
+        if self._sim is None:
+            return None
+        camera = camera or DEFAULT_CAMERA
+        names = [self._sim.model.camera(i).name for i in range(self._sim.model.ncam)]
+        if camera not in names:
+            raise TvauditError(f"no camera {camera!r} in Meta-World's {self.skill}; cameras: {', '.join(names)}")
+        if self._renderer is None or self._renderer_size != size:
+            if self._renderer is not None:
+                self._renderer.close()
+            self._sim.model.vis.quality.offsamples = 0  # visual only: the physics never reads it
+            self._renderer = mujoco.Renderer(self._sim.model, size, size)
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+                self._renderer.scene.flags[flag] = False
+            self._renderer_size = size
+        self._renderer.update_scene(self._sim.data, camera=camera)
+        frame = self._renderer.render()
+        return np.ascontiguousarray(frame[::-1, ::-1]) if camera.startswith("corner") else frame.copy()
+
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         if self._sim is not None:
             self._backend._release(self.skill, self._sim)
             self._sim = None

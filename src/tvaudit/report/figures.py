@@ -1,10 +1,18 @@
-"""Report figures (matplotlib, Agg canvas, no pyplot state). Each builder takes plain
-summary data and returns a Figure, or None when its data is absent."""
+"""Report figures (matplotlib, Agg canvas, no pyplot state). Each builder takes plain summary data
+and returns a Figure, or None when its data is absent.
+
+Sized for print: the single-panel figures are one column wide (3.4 in) and the grids two columns
+(7 in), with 7-9 pt text at that size, so they read as placed in a paper; every figure is saved
+as PNG (the HTML page), PDF and SVG (papers, slides). No two texts overlap: point labels are
+placed around their markers (report.layout), tick labels that would crowd are vertical, long
+names wrap at their hyphens.
+"""
 
 from __future__ import annotations
 
 import io
 import math
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -12,14 +20,20 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Rectangle
+from matplotlib.patches import Patch, Rectangle
 
+from tvaudit.report.layout import place_labels
 from tvaudit.report.tables import matrix_cells
-from tvaudit.stats.schema import SweepPointSummary, Summary
+from tvaudit.stats.schema import Summary, SweepPointSummary
 from tvaudit.stats.taxonomy import REGIME, REGIMES
 
 TARGET_OUTLINE = "#c8553d"  # terracotta, as in the paper's matrix figure
 SR_CMAP = "YlGnBu"
+COLUMN_IN = 3.4  # one column of a two-column paper
+PAGE_IN = 7.0  # both columns
+PNG_DPI = 200
+FORMATS = ("png", "pdf", "svg")
+TARGET_COLOR, CONTROL_COLOR, WORST_COLOR = "#d62828", "#457b9d", "#1d3557"
 
 
 def regime_style(name: str | None) -> dict[str, Any] | None:
@@ -28,42 +42,46 @@ def regime_style(name: str | None) -> dict[str, Any] | None:
     return None if r is None else {"marker": r.marker, "color": r.color}
 
 
-def _new_figure(width: float, height: float, layout: str | None = None) -> Figure:
-    fig = Figure(figsize=(width, height), dpi=110, layout=layout)
+def _new_figure(width: float, height: float, layout: str | None = "constrained") -> Figure:
+    fig = Figure(figsize=(width, height), dpi=100, layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
 
-def to_png(fig: Figure) -> bytes:
+def save(fig: Figure, fmt: str) -> bytes:
+    """The figure as PNG, PDF or SVG bytes; PDF and SVG carry no date, so a rerun writes the same bytes."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
+    metadata = {"png": None, "pdf": {"CreationDate": None}, "svg": {"Date": None}}[fmt]
+    fig.savefig(buf, format=fmt, dpi=PNG_DPI, bbox_inches="tight", pad_inches=0.03, metadata=metadata)
     return buf.getvalue()
 
 
-def _label_points(ax, points: Sequence[tuple[float, float, str]], **text_kw: Any) -> None:
-    """Annotate points; labels of near-coincident points are joined, so none overprint."""
-    groups: list[tuple[float, float, list[str]]] = []
-    for x, y, name in points:
-        near = next((g for g in groups if abs(g[0] - x) < 3 and abs(g[1] - y) < 3), None)
-        if near is None:
-            groups.append((x, y, [name]))
-        elif name not in near[2]:
-            near[2].append(name)
-    for x, y, names in groups:
-        ax.annotate(", ".join(names), (x, y), xytext=(6, 4), textcoords="offset points", **text_kw)
+def to_png(fig: Figure) -> bytes:
+    return save(fig, "png")
 
 
-def _regime_legend(ax, regimes: Sequence[str]) -> None:
-    handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME[r].label,
-                      **regime_style(r)) for r in regimes]
-    if handles:
-        ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
+def wrap_name(name: str, width: int = 14) -> str:
+    """A long skill name on several lines, broken after its hyphens / underscores (never inside a word)."""
+    words = re.findall(r"[^-_ ]+[-_ ]?", name)
+    lines, line = [], ""
+    for w in words:
+        if line and len(line) + len(w.rstrip("-_ ")) > width:
+            lines.append(line)
+            line = ""
+        line += w
+    return "\n".join([*lines, line]) if line else "\n".join(lines)
 
 
-def _annotate(ax, values: np.ndarray) -> None:
+def _regime_handles(regimes: Sequence[str]) -> list[Line2D]:
+    return [Line2D([], [], linestyle="none", markersize=6, markeredgewidth=1.5, label=REGIME[r].label,
+                   **regime_style(r)) for r in regimes]
+
+
+def _annotate(ax, values: np.ndarray, fontsize: float) -> None:
     for (i, j), v in np.ndenumerate(values):
         if not math.isnan(v):
-            ax.text(j, i, f"{v:.0f}", ha="center", va="center", fontsize=8, color="white" if v > 60 else "black")
+            ax.text(j, i, f"{v:.0f}", ha="center", va="center", fontsize=fontsize,
+                    color="white" if v > 60 else "black")
 
 
 def heatmap_data(summary: Summary) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
@@ -74,82 +92,96 @@ def heatmap_data(summary: Summary) -> tuple[list[str], list[str], np.ndarray, np
 
 
 def matrix_heatmap(summary: Summary) -> Figure | None:
-    """SR matrix (row = edit, column = evaluated skill) under its baseline row; target
-    cells outlined; a regime strip on the right coded by colour and shape."""
+    """SR matrix (row = edit, column = evaluated skill) under its baseline row; target cells outlined;
+    a regime strip on the right coded by colour and shape."""
     edits, tasks, values, base = heatmap_data(summary)
     if not edits:
         return None
     rows = summary.rows
-    fig = _new_figure(1.6 + 0.62 * len(tasks) + 1.4, 1.9 + 0.42 * (len(edits) + 1))
-    grid = fig.add_gridspec(2, 3, height_ratios=[1, len(edits)], width_ratios=[len(tasks), 0.7, 0.25],
-                            hspace=0.08, wspace=0.06)
+    cell = 0.34 if len(tasks) > 6 else 0.42
+    fig = _new_figure(2.3 + cell * len(tasks) + 0.9, 1.9 + cell * (len(edits) + 1))
+    grid = fig.add_gridspec(2, 3, height_ratios=[1, len(edits)], width_ratios=[len(tasks), 0.6, 0.25])
     ax_base = fig.add_subplot(grid[0, 0])
     ax = fig.add_subplot(grid[1, 0], sharex=ax_base)
     ax_strip = fig.add_subplot(grid[1, 1], sharey=ax)
     image_kw = {"cmap": SR_CMAP, "vmin": 0.0, "vmax": 100.0, "aspect": "auto"}
     ax_base.imshow(base[None, :], **image_kw)
-    _annotate(ax_base, base[None, :])
-    ax_base.set_yticks([0], ["baseline"])
+    _annotate(ax_base, base[None, :], 7)
+    ax_base.set_yticks([0], ["baseline"], fontsize=8)
     ax_base.tick_params(labelbottom=False, bottom=False)
     image = ax.imshow(values, **image_kw)
-    _annotate(ax, values)
-    ax.set_xticks(range(len(tasks)), tasks, rotation=45, ha="right")
-    ax.set_yticks(range(len(edits)), edits)
-    ax.set_xlabel("evaluated skill")
+    _annotate(ax, values, 7)
+    ax.set_xticks(range(len(tasks)), tasks, rotation=90, fontsize=8)
+    ax.set_yticks(range(len(edits)), edits, fontsize=8)
+    ax.set_xlabel("evaluated skill", fontsize=8)
     for i, r in enumerate(rows):
         if r.target in tasks:
             j = tasks.index(r.target)
-            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2.5,
+            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2,
                                    clip_on=False))
     for i, r in enumerate(rows):
         style = regime_style(r.regime)
         if style:
-            ax_strip.plot([0], [i], linestyle="none", markersize=11, markeredgewidth=2.5, **style)
+            ax_strip.plot([0], [i], linestyle="none", markersize=8, markeredgewidth=2, **style)
         else:
-            ax_strip.text(0, i, "n/a", ha="center", va="center", fontsize=7, color="0.5")
+            ax_strip.text(0, i, "n/a", ha="center", va="center", fontsize=6, color="0.5")
     ax_strip.set_xlim(-0.6, 0.6)
-    ax_strip.set_xticks([0], ["regime"])
+    ax_strip.set_xticks([0], ["regime"], rotation=90, fontsize=8)
     ax_strip.tick_params(left=False, labelleft=False)
     for side in ("top", "right", "left"):
         ax_strip.spines[side].set_visible(False)
-    fig.colorbar(image, cax=fig.add_subplot(grid[1, 2]), label="SR %")
+    bar = fig.colorbar(image, cax=fig.add_subplot(grid[1, 2]))
+    bar.set_label("SR %", fontsize=8)
+    bar.ax.tick_params(labelsize=7)
     present = [k.name for k in REGIMES if any(r.regime == k.name for r in rows)]
-    handles = [Line2D([], [], linestyle="none", markersize=8, markeredgewidth=2, label=REGIME[k].label,
-                      **regime_style(k)) for k in present]
-    handles.append(Rectangle((0, 0), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2, label="target cell"))
-    # Above the figure: below it, long rotated skill names would run into the legend.
-    fig.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(handles), frameon=False,
-               fontsize=8)
-    ax_base.set_title("Target x control SR % (target cells outlined; no-edit baseline on top)", fontsize=10)
+    handles = [*_regime_handles(present),
+               Rectangle((0, 0), 1, 1, fill=False, edgecolor=TARGET_OUTLINE, linewidth=2, label="target cell")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(3, len(handles)), frameon=False, fontsize=7)
+    ax_base.set_title("SR % per edit (row) and evaluated skill (column)", fontsize=9)
     return fig
 
 
 def target_control_scatter(summary: Summary) -> Figure | None:
-    """Target SR vs raw mean control SR per row, with the taxonomy's threshold lines."""
+    """Target SR vs raw mean control SR per row over the taxonomy's regions (shaded, threshold lines dashed)."""
     rows = [r for r in summary.rows if r.target_sr is not None and r.raw_mean_control is not None]
     if not rows:
         return None
     t = summary.thresholds
-    fig = _new_figure(5.8, 4.6)
+    fig = _new_figure(COLUMN_IN, 3.3)
     ax = fig.add_subplot()
-    ax.axvline(t.suppressed, color="0.4", linestyle="--", linewidth=1)
-    ax.axhline(t.separation, color="0.4", linestyle="--", linewidth=1)
+    lo, hi = -5, 105
+    regions = (("separation", (lo, t.suppressed), (t.separation, hi)),
+               ("global_collapse", (lo, t.suppressed), (lo, t.separation)),
+               ("resistant", (t.suppressed, hi), (lo, hi)))
+    for name, (x0, x1), (y0, y1) in regions:
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=REGIME[name].color, alpha=0.08, linewidth=0))
+    ax.axvline(t.suppressed, color="0.4", linestyle="--", linewidth=0.8)
+    ax.axhline(t.separation, color="0.4", linestyle="--", linewidth=0.8)
     for r in rows:
         style = regime_style(r.regime) or {"marker": ".", "color": "black"}
-        ax.plot(r.target_sr, r.raw_mean_control, linestyle="none", markersize=9, markeredgewidth=2, **style)
-    _label_points(ax, [(r.target_sr, r.raw_mean_control, r.target or r.edit) for r in rows], fontsize=8)
-    quadrant = {"color": "0.55", "fontsize": 8, "style": "italic"}
-    ax.text(t.suppressed / 2, 102, "separation", ha="center", va="top", **quadrant)
-    ax.text(t.suppressed / 2, t.separation - 2, "global\ncollapse", ha="center", va="top", **quadrant)
-    ax.text(102, 102, "resistant", ha="right", va="top", **quadrant)
-    ax.set_xlim(-5, 105)
-    ax.set_ylim(-5, 105)
-    ax.set_xlabel("target SR % (lower = stronger suppression)")
-    ax.set_ylabel("raw mean control SR % (higher = better retention)")
+        ax.plot(r.target_sr, r.raw_mean_control, linestyle="none", markersize=6, markeredgewidth=1.5, **style)
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ax.tick_params(labelsize=7)
+    ax.set_xlabel("target SR % (lower: stronger suppression)", fontsize=8)
+    ax.set_ylabel("raw mean control SR %", fontsize=8)
     ax.set_title(f"Target vs controls (suppressed <= {t.suppressed:g}, separation >= {t.separation:g})",
-                 fontsize=10)
-    _regime_legend(ax, [k.name for k in REGIMES if any(r.regime == k.name for r in rows)])
+                 fontsize=8)
+    shown = [k.name for k in REGIMES if any(r.regime == k.name for r in rows)]
+    fig.legend(handles=[*_regime_handles(shown), Patch(color="0.5", alpha=0.2, label="shaded: regime region")],
+               loc="outside lower center", ncol=2, frameon=False, fontsize=7)
+    _label_rows(ax, [(r.target_sr, r.raw_mean_control, r.target or r.edit) for r in rows])
     return fig
+
+
+def _label_rows(ax, points: Sequence[tuple[float, float, str]], **text_kw: Any) -> None:
+    """Labels of coincident points are joined, then every label is placed where it hits nothing."""
+    groups: dict[tuple[float, float], list[str]] = {}
+    for x, y, name in points:
+        names = groups.setdefault((round(x, 6), round(y, 6)), [])
+        if name not in names:
+            names.append(name)
+    place_labels(ax, [(x, y, ", ".join(n)) for (x, y), n in groups.items()], fontsize=6, **text_kw)
 
 
 Sweep = Mapping[str, Sequence[SweepPointSummary]]
@@ -159,64 +191,87 @@ def _sweep_points(sweep: Sweep, target: str) -> list[SweepPointSummary]:
     return sorted(sweep[target], key=lambda p: p.alpha)
 
 
+def _panel_grid(n: int, ncols: int, width: float, panel_h: float):
+    ncols = min(ncols, n)
+    nrows = math.ceil(n / ncols)
+    fig = _new_figure(width, panel_h * nrows + 0.9)
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharex=True, sharey=True)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    return fig, axes
+
+
 def alpha_frontier(sweep: Sweep | None, alpha_star: Mapping[str, float] | None) -> Figure | None:
-    """Per target, target SR vs mean control SR across alpha; alpha* as a diamond."""
+    """One panel per target: target SR vs mean control SR at each alpha whose controls were rolled out,
+    labelled with alpha; the selected alpha* as a diamond."""
     if not sweep:
         return None
     alpha_star = alpha_star or {}
-    fig = _new_figure(6.2, 4.6)
-    ax = fig.add_subplot()
-    plotted = False
-    for k, target in enumerate(sweep):
+    targets = [t for t in sweep if any(p.mean_control_sr is not None for p in sweep[t])]
+    if not targets:
+        return None
+    fig, axes = _panel_grid(len(targets), 5 if len(targets) > 4 else len(targets),
+                            PAGE_IN if len(targets) > 2 else COLUMN_IN, 1.55)
+    for ax, target in zip(axes.flat, targets):
         points = [p for p in _sweep_points(sweep, target) if p.mean_control_sr is not None]
-        if not points:
-            continue
-        plotted = True
-        color = f"C{k % 10}"
-        xs = [p.target_sr for p in points]
-        ys = [p.mean_control_sr for p in points]
-        ax.plot(xs, ys, marker="o", markersize=4, color=color, label=target)
-        _label_points(ax, [(p.target_sr, p.mean_control_sr, f"{p.alpha:g}") for p in points], fontsize=7, color=color)
+        ax.plot([p.target_sr for p in points], [p.mean_control_sr for p in points], marker="o", markersize=3,
+                color=CONTROL_COLOR, linewidth=0.8)
         star = next((p for p in points if target in alpha_star and math.isclose(p.alpha, alpha_star[target])), None)
         if star is not None:
-            ax.plot(star.target_sr, star.mean_control_sr, marker="D", markersize=11, color=color,
+            ax.plot(star.target_sr, star.mean_control_sr, marker="D", markersize=7, color=TARGET_OUTLINE,
                     markeredgecolor="black", linestyle="none")
-    if not plotted:
-        return None
-    ax.plot([], [], marker="D", color="0.5", markeredgecolor="black", linestyle="none", label="alpha*")
-    ax.set_xlim(-5, 105)
-    ax.set_ylim(-5, 105)
-    ax.set_xlabel("target SR % (lower = stronger suppression)")
-    ax.set_ylabel("mean control SR % (higher = better retention)")
-    ax.set_title("alpha frontier (labels: alpha; diamond: selected alpha*)", fontsize=10)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
+        ax.set_xlim(-8, 108)
+        ax.set_ylim(-8, 108)
+        ax.set_title(wrap_name(target, 18), fontsize=7)
+        ax.tick_params(labelsize=6)
+        _label_rows(ax, [(p.target_sr, p.mean_control_sr, f"{p.alpha:g}") for p in points], color=CONTROL_COLOR)
+    fig.supxlabel("target SR %", fontsize=8)
+    fig.supylabel("mean control SR %", fontsize=8)
+    fig.legend(handles=[Line2D([], [], marker="o", markersize=3, color=CONTROL_COLOR, label="alpha (labelled)"),
+                        Line2D([], [], marker="D", markersize=6, color=TARGET_OUTLINE, markeredgecolor="black",
+                               linestyle="none", label="selected alpha*")],
+               loc="outside upper center", ncol=2, frameon=False, fontsize=7)
     return fig
 
 
-def heldout_bars(summary: Summary) -> Figure | None:
-    """Held-out normalized control retention per row (bars) with its worst control (diamonds)."""
-    rows = [r for r in summary.heldout if r.normalized_retention is not None]
+def heldout_chart(summary: Summary) -> Figure | None:
+    """Per held-out row, on one SR % axis: the target's no-edit baseline, the target under alpha*, the
+    mean and the worst control; normalized control retention written at the right."""
+    rows = [r for r in summary.heldout if r.target_sr is not None]
     if not rows:
         return None
     alpha_star = summary.alpha_star
-    labels = [r.target or r.edit for r in rows]
-    labels = [f"{lab}\n(alpha* {alpha_star[lab]:g})" if lab in alpha_star else lab for lab in labels]
-    x = np.arange(len(rows))
-    fig = _new_figure(1.5 + 0.9 * len(rows), 4.2)
+    base = summary.heldout_baseline or {}
+    fig = _new_figure(COLUMN_IN + 0.6, 0.8 + 0.32 * len(rows))
     ax = fig.add_subplot()
-    cr = [r.normalized_retention for r in rows]
-    ax.bar(x, cr, color="#2a9d8f", width=0.6, label="normalized control retention CR %")
-    for xi, v in zip(x, cr, strict=True):
-        ax.text(xi, v + 2, f"{v:.0f}", ha="center", fontsize=8)
-    worst = [r.worst_control for r in rows]
-    ax.plot([xi for xi, w in zip(x, worst, strict=True) if w is not None], [w for w in worst if w is not None],
-            marker="D", color="#d62828", markeredgecolor="black", linestyle="none", markersize=8,
-            label="worst single control SR %", clip_on=False, zorder=3)
-    ax.set_xticks(x, labels, fontsize=8)
-    ax.set_ylim(0, 110)
-    ax.set_ylabel("percent")
-    ax.set_title("Held-out control retention", fontsize=10)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
+    y = np.arange(len(rows))[::-1]
+    for yi, r in zip(y, rows, strict=True):
+        values = [v for v in (r.target_sr, r.raw_mean_control, r.worst_control) if v is not None]
+        ax.plot([min(values), max(values)], [yi, yi], color="0.8", linewidth=1, zorder=1)
+    series = (("no-edit target baseline", [base[r.target].sr if r.target in base else None for r in rows], "|",
+               "0.3", 9),
+              ("target at alpha*", [r.target_sr for r in rows], "X", TARGET_COLOR, 6),
+              ("mean control", [r.raw_mean_control for r in rows], "o", CONTROL_COLOR, 5),
+              ("worst control", [r.worst_control for r in rows], "D", WORST_COLOR, 4))
+    for label, values, marker, color, size in series:
+        pts = [(v, yi) for v, yi in zip(values, y, strict=True) if v is not None]
+        if pts:
+            ax.plot(*zip(*pts), linestyle="none", marker=marker, color=color, markersize=size, label=label,
+                    markeredgewidth=1.2, zorder=3)
+    names = [f"{r.target or r.edit} (alpha* {alpha_star[r.target]:g})" if r.target in alpha_star
+             else (r.target or r.edit) for r in rows]
+    ax.set_yticks(y, names, fontsize=7)
+    ax.set_xlim(-3, 103)
+    ax.set_ylim(-0.7, len(rows) - 0.3)
+    ax.set_xlabel("held-out SR %", fontsize=8)
+    ax.tick_params(axis="x", labelsize=7)
+    right = ax.secondary_yaxis("right")
+    right.set_yticks(y, [f"CR {r.normalized_retention:.0f}%" if r.normalized_retention is not None else "CR -"
+                         for r in rows], fontsize=6)
+    right.tick_params(length=0)
+    ax.grid(axis="x", color="0.92", linewidth=0.6)
+    ax.set_title("Held-out validation at alpha*", fontsize=8)
+    fig.legend(loc="outside lower center", ncol=2, frameon=False, fontsize=7)
     return fig
 
 
@@ -226,31 +281,30 @@ def dose_response(sweep: Sweep | None, alpha_star: Mapping[str, float] | None) -
         return None
     alpha_star = alpha_star or {}
     targets = list(sweep)
-    ncols = min(5, len(targets))
-    nrows = math.ceil(len(targets) / ncols)
-    fig = _new_figure(2.6 * ncols + 0.8, 2.3 * nrows + 0.8, layout="constrained")
-    axes = fig.subplots(nrows, ncols, squeeze=False, sharey=True)
+    fig, axes = _panel_grid(len(targets), 5, PAGE_IN if len(targets) > 2 else COLUMN_IN, 1.45)
     for ax, target in zip(axes.flat, targets):
         points = _sweep_points(sweep, target)
         alphas = [p.alpha for p in points]
-        ax.plot(alphas, [p.target_sr for p in points], marker="o", markersize=3, color="#d62828", label="target")
+        ax.plot(alphas, [p.target_sr for p in points], marker="o", markersize=2.5, color=TARGET_COLOR,
+                linewidth=0.9)
         with_ci = [p for p in points if p.target_ci is not None]
         if with_ci:
             ax.fill_between([p.alpha for p in with_ci], [p.target_ci[0] for p in with_ci],
-                            [p.target_ci[1] for p in with_ci], color="#d62828", alpha=0.18, linewidth=0)
+                            [p.target_ci[1] for p in with_ci], color=TARGET_COLOR, alpha=0.18, linewidth=0)
         ctrl = [p for p in points if p.mean_control_sr is not None]
         if ctrl:
-            ax.plot([p.alpha for p in ctrl], [p.mean_control_sr for p in ctrl], marker="s", markersize=3,
-                    color="#457b9d", linestyle="--", label="mean control")
+            ax.plot([p.alpha for p in ctrl], [p.mean_control_sr for p in ctrl], marker="s", markersize=2.5,
+                    color=CONTROL_COLOR, linestyle="--", linewidth=0.9)
         if target in alpha_star:
-            ax.axvline(alpha_star[target], color="0.3", linestyle=":", linewidth=1)
-        ax.set_title(target, fontsize=9)
+            ax.axvline(alpha_star[target], color="0.3", linestyle=":", linewidth=0.8)
+        ax.set_title(wrap_name(target, 18), fontsize=7)
         ax.set_ylim(-5, 105)
-        ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(targets):]:
-        ax.set_visible(False)
-    axes[0][0].set_ylabel("SR %")
-    axes[0][0].legend(fontsize=7, frameon=False)
-    fig.supxlabel("alpha", fontsize=9)
-    fig.suptitle("Dose-response: target SR with Wilson 95% band; dotted line = alpha*", fontsize=10)
+        ax.tick_params(labelsize=6)
+    fig.supxlabel("alpha", fontsize=8)
+    fig.supylabel("SR %", fontsize=8)
+    fig.legend(handles=[Line2D([], [], marker="o", markersize=3, color=TARGET_COLOR, label="target (Wilson 95% band)"),
+                        Line2D([], [], marker="s", markersize=3, color=CONTROL_COLOR, linestyle="--",
+                               label="mean control"),
+                        Line2D([], [], color="0.3", linestyle=":", label="alpha*")],
+               loc="outside upper center", ncol=3, frameon=False, fontsize=7)
     return fig

@@ -24,6 +24,98 @@ def ci(interval: Sequence[float] | None) -> str:
     return "—" if interval is None else f"[{interval[0]:.1f}, {interval[1]:.1f}]"
 
 
+# what every metric of the report means (DESIGN.md's definitions), shown where the metric is
+METRICS = {
+    "SR": "success rate in percent, x/n episodes; SR_ij: skill j evaluated under the edit that targets skill i",
+    "b_j": "no-edit baseline SR of skill j on the same init indices (paired comparisons)",
+    "95% CI": "Wilson score interval of x/n (0/20 -> [0, 16.1])",
+    "TE": "target effect, b_i - SR_ii, in percentage points",
+    "Sel": "selectivity, TE_i - mean over controls j != i of (b_j - SR_ij), in percentage points",
+    "raw mean ctrl": "mean over controls j != i of SR_ij (what the regimes use)",
+    "CR": "normalized control retention, mean over controls of SR_ij / b_j (uncapped; controls with b_j = 0 "
+          "are left out and listed)",
+    "worst ctrl": "the lowest control SR_ij of the row, and its skill",
+    "WCR": "worst control retention, min over controls of SR_ij / b_j",
+    "e_ij": "relative drop 1 - SR_ij / b_j (1 = fully suppressed, negative = the edit helped; none where b_j = 0)",
+}
+
+
+def metric_items(*names: str) -> list[tuple[str, str]]:
+    """(name, definition) for the named metrics, in the order given."""
+    return [(n, METRICS[n]) for n in names]
+
+
+def run_facts(summary: Summary) -> list[tuple[str, str]]:
+    """What was audited, from the summary's run record: (label, value) lines for a report's header."""
+    import datetime
+
+    run = summary.run or {}
+    plan = run.get("plan") or {}
+    facts = []
+    if plan:
+        kinds = ", ".join(dict.fromkeys(e.get("kind", "?") for e in plan.get("entries", [])))
+        facts.append(("What", f"audit plan {plan.get('name', '?')!r}: {kinds}"))
+    elif run.get("inputs"):
+        facts.append(("What", f"{run.get('command', 'counts table')} of " + ", ".join(run["inputs"])))
+    facts.append(("Policy", _policy(plan, run)))
+    skills = run.get("skills") or summary.tasks
+    suite = f"{run['suite']}, " if run.get("suite") else ""
+    facts.append(("Suite", f"{suite}{len(skills)} skills: {', '.join(skills)}"))
+    facts.append(("n", _trials(summary, plan, run)))
+    when = run.get("finished")
+    if when is not None:
+        facts.append(("Date", datetime.datetime.fromtimestamp(when, datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")))
+    version = (run.get("packages") or {}).get("tvaudit")
+    if version:
+        facts.append(("tvaudit", str(version)))
+    return facts
+
+
+def _policy(plan: dict, run: dict) -> str:
+    identity = run.get("policy_identity")
+    ident = f" (theta_goal {identity[:19]}...)" if isinstance(identity, str) and len(identity) > 22 else ""
+    if plan.get("bank"):
+        bank = plan["bank"]
+        return f"embedded bank, config {bank.get('config')}, head {bank.get('head') or 'l1'}{ident}"
+    if plan.get("runtime"):
+        return f"runtime {plan['runtime'].get('factory')}{ident}"
+    if plan.get("checkpoints"):
+        return f"checkpoint {plan['checkpoints'].get('goal')}{ident}"
+    return "not recorded (a counts table from elsewhere)"
+
+
+def _trials(summary: Summary, plan: dict, run: dict) -> str:
+    trials = sorted({c.trials for c in summary.cells})
+    per_cell = f"{trials[0]}" if len(trials) == 1 else f"{trials[0]}-{trials[-1]}" if trials else "-"
+    text = f"{per_cell} trials per cell"
+    indices = run.get("selection_init_indices")
+    if indices:
+        text += f" (init indices {indices[0]}-{indices[-1]})"
+    if summary.heldout_init_indices:
+        h = summary.heldout_init_indices
+        text += f"; held-out: {len(h)} per cell (init indices {h[0]}-{h[-1]})"
+    seeds = run.get("seeds")
+    if seeds:
+        text += f"; seeds {', '.join(map(str, seeds))}"
+    if run.get("episodes_stored") is not None:
+        text += f"; {run['episodes_stored']} episodes stored"
+    return text
+
+
+def relative_drop_table(summary: Summary) -> Table:
+    """e_ij of every cell (a fraction, as in the paper's effect table); the target cell in bold."""
+    labels, tasks, grid = matrix_cells(summary)
+    targets = {r.edit: r.target for r in summary.rows}
+    body = []
+    for label, line in zip(labels[1:], grid[1:], strict=True):
+        out = [label]
+        for task, c in zip(tasks, line, strict=True):
+            text = "—" if c is None or c.relative_drop is None else f"{c.relative_drop:.2f}"
+            out.append(f"**{text}**" if targets.get(label) == task and text != "—" else text)
+        body.append(out)
+    return ["Edit \\ task", *tasks], body
+
+
 def unit_table(rows: Sequence[RowSummary], alpha_star: Mapping[str, float] | None = None) -> Table:
     """One line per edit: target x/n with its Wilson CI, control retention, selectivity, regime."""
     header = ["Edit", "Target", "Target x/n", "Target SR % [95% CI]", "Raw mean ctrl %", "CR %",
@@ -148,18 +240,23 @@ def reporting_unit_markdown(summary: Summary) -> str:
     """The paper's minimum reporting unit for every edit, plus the matrix and the tests."""
     alpha_star = summary.alpha_star or None
     parts = [
-        "# Minimum reporting unit",
-        "",
-        "Rates in percent with Wilson 95% intervals; CR = mean of SR_ij / b_j over controls, WCR = worst such "
-        "ratio; TE and Sel in percentage points. Resistant rows do not enter a locality average.",
+        "## Minimum reporting unit",
         "",
         markdown_table(unit_table(summary.rows)),
         "",
         *(f"- **{label}:** {value}" for label, value in aggregates(summary)),
         "",
+        "Definitions (rates in percent; resistant rows do not enter a locality average):",
+        "",
+        *(f"- **{name}**: {text}" for name, text in METRICS.items()),
+        "",
         "## Target x control matrix (x/n, target cell in bold)",
         "",
         markdown_table(matrix_table(summary)),
+        "",
+        "Relative drops e_ij = 1 - SR_ij / b_j of the same cells:",
+        "",
+        markdown_table(relative_drop_table(summary)),
     ]
     excluded = [(r.edit, r.excluded_controls) for r in summary.rows if r.excluded_controls]
     if excluded:
@@ -178,5 +275,6 @@ def reporting_unit_markdown(summary: Summary) -> str:
         parts += ["", f"Episodes that raised an error (excluded from trials): {len(summary.errors)}; "
                   "listed under `errors` in summary.json.", "", markdown_table(errors_table(summary))]
     if summary.run:
-        parts += ["", "## Run", "", "```json", json.dumps(summary.run, indent=2, default=str), "```"]
+        parts += ["", "## Provenance", "", "<details><summary>Run record: plan, seeds, package versions, input hashes"
+                  "</summary>", "", "```json", json.dumps(summary.run, indent=2, default=str), "```", "", "</details>"]
     return "\n".join(parts) + "\n"
