@@ -43,7 +43,9 @@ def make_run(tmp_path, *, extras=True):
         summary["sweep"] = {t: sweep_points(p) for t, p in SWEEP.items()}
         summary["heldout"] = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0,
                                        n_bootstrap=500).to_json()["rows"]
-        summary["run"] = {"config": "phase1.yaml", "seeds": [0], "versions": {"tvaudit": "0.1.0"}}
+        summary["run"] = {"plan": {"name": "phase1", "entries": [{"kind": "matrix"}, {"kind": "sweep"}]},
+                          "config": "phase1.yaml", "seeds": [0], "packages": {"tvaudit": "0.1.0"},
+                          "finished": 1767225600.0}
     (run / "summary.json").write_text(json.dumps(summary))
     return run, summary
 
@@ -58,21 +60,44 @@ def test_full_report(tmp_path):
         image = imread(run / "figures" / f"{name}.png")
         assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 200
         assert image.std() > 0.05  # not blank
+        assert (run / "figures" / f"{name}.pdf").read_bytes().startswith(b"%PDF-")
+        assert b"<svg" in (run / "figures" / f"{name}.svg").read_bytes()[:2000]
     page = index.read_text()
-    # self-contained: every image inline, nothing fetched from elsewhere
+    # self-contained: every image inline, nothing fetched from elsewhere (links only to the page's own sections)
     embedded = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", page)
     assert len(embedded) == len(FIGURES)
     assert all(base64.b64decode(e).startswith(PNG_MAGIC) for e in embedded)
-    assert not re.search(r"(src|href)=['\"](?!data:)", page)
+    assert not re.search(r"(src|href)=['\"](?!data:|#)", page)
     assert "<script" not in page and "<link" not in page
+    # the header says what was audited; the contents list every section, and every section is listed
+    assert "<dt>What</dt><dd>audit plan &#x27;phase1&#x27;: matrix, sweep</dd>" in page
+    assert "<dt>n</dt><dd>20 trials per cell" in page and "<dt>Date</dt><dd>2026-01-01 00:00 UTC</dd>" in page
+    assert "<dt>tvaudit</dt><dd>0.1.0</dd>" in page and "<h1>tvaudit audit: phase1</h1>" in page
+    toc = re.findall(r"<li><a href='#([a-z0-9-]+)'>", page)
+    assert toc == re.findall(r"<section id='([a-z0-9-]+)'>", page) and len(toc) == len(set(toc)) >= 6
+    # every metric is defined, and the provenance is collapsed
+    for metric in ("TE", "Sel", "CR", "WCR", "e_ij", "95% CI"):
+        assert f"<dt>{metric}</dt><dd>" in page
+    assert "<details><summary>Run record" in page and "phase1.yaml" in page.split("<details>")[1]
     # the tables are inline
-    assert "<td>neg_t0</td><td>t0</td><td>0/20</td><td>0.0 [0.0, 16.1]</td>" in page
-    assert "<td><b>0/20 (0%)</b></td>" in page  # a target cell of the matrix
+    assert re.search(r"<td>neg_t0</td><td>t0</td><td class='num'>0/20</td><td class='num'>0.0 \[0.0, 16.1\]</td>",
+                     page)
+    assert "<td class='num'><b>0/20 (0%)</b></td>" in page  # a target cell of the matrix
     assert "<td>neg_t6@1.25</td>" in page  # held-out rows present
-    assert "phase1.yaml" in page
     md = (run / "report.md").read_text()
-    assert md.startswith("# Minimum reporting unit")
+    assert md.startswith("# tvaudit audit: phase1\n\n- **What:** audit plan 'phase1': matrix, sweep")
+    assert "## Minimum reporting unit" in md and "- **e_ij**: relative drop" in md
     assert "## Held-out validation" in md and "| neg_t0@0.75 | t0 | 0.7 | 0/20 |" in md
+    for name in FIGURES:  # report.md links every figure, and its PDF and SVG
+        assert f"](figures/{name}.png)" in md and f"(figures/{name}.pdf)" in md and f"(figures/{name}.svg)" in md
+
+
+def test_vector_figures_are_reproducible(tmp_path):
+    run, _ = make_run(tmp_path)
+    write_report(run)
+    first = {p.name: p.read_bytes() for p in (run / "figures").iterdir() if p.suffix in (".pdf", ".svg")}
+    write_report(run)
+    assert first == {p.name: p.read_bytes() for p in (run / "figures").iterdir() if p.suffix in (".pdf", ".svg")}
 
 
 def test_markdown_matrix_matches_cells(tmp_path):
@@ -111,16 +136,19 @@ def test_heatmap_plots_the_cells():
     assert [t.get_text() for t in strip.texts] == ["n/a"]  # the target-less random row
 
 
-def test_figures_skipped_without_their_data(tmp_path):
+def test_figures_and_sections_skipped_without_their_data(tmp_path):
     run, _ = make_run(tmp_path, extras=False)
     stale = run / "figures"
     stale.mkdir()
-    (stale / "dose_response.png").write_bytes(b"old")
+    for ext in ("png", "pdf", "svg"):
+        (stale / f"dose_response.{ext}").write_bytes(b"old")
     page = write_report(run).read_text()
-    present = sorted(p.stem for p in (run / "figures").glob("*.png"))
-    assert present == ["matrix_heatmap", "target_control_scatter"]
-    for what in ("held-out retention: not drawn", "alpha frontier: not drawn", "dose-response: not drawn"):
-        assert what in page
+    present = sorted(p.name for p in (run / "figures").iterdir())
+    assert present == [f"{n}.{e}" for n in ("matrix_heatmap", "target_control_scatter") for e in ("pdf", "png", "svg")]
+    assert "not drawn" not in page
+    for absent in ("Held-out validation", "alpha sweep", "Provenance", "Rollout clips"):
+        assert f">{absent}<" not in page  # neither a section nor a contents entry
+    assert len(re.findall("<img ", page)) == 2
 
 
 def _sweep(points):
@@ -129,24 +157,33 @@ def _sweep(points):
 
 def test_frontier_marks_alpha_star():
     fig = F.alpha_frontier(_sweep({t: sweep_points(p) for t, p in SWEEP.items()}), {"t0": 0.7})
-    ax = fig.axes[0]
-    diamonds = [line for line in ax.lines if line.get_marker() == "D" and len(line.get_xdata())]
-    assert [(float(d.get_xdata()[0]), float(d.get_ydata()[0])) for d in diamonds] == [(0.0, 75.0)]
-    # points without controls are left off the frontier (t0 at 0.9)
-    t0 = next(line for line in ax.lines if line.get_label() == "t0")
-    assert list(t0.get_xdata()) == [60, 10, 0, 0, 0, 0]
+    panels = {ax.get_title(): ax for ax in fig.axes if ax.get_visible()}
+    assert list(panels) == ["t0", "t3"]
+    diamonds = [(line.get_xdata()[0], line.get_ydata()[0]) for ax in panels.values() for line in ax.lines
+                if line.get_marker() == "D"]
+    assert diamonds == [(0.0, 75.0)]  # only t0 has an alpha*
+    # points without controls are left off the frontier (t0 at 0.9); every other alpha is labelled
+    t0 = panels["t0"].lines[0]
+    assert list(t0.get_xdata()) == [60, 10, 0, 0, 0, 0] and list(t0.get_ydata()) == [83, 77, 75, 75, 38, 0]
+    labels = sorted(t.get_text() for t in panels["t0"].texts)
+    assert labels == ["0.5", "0.6", "0.7, 0.8", "1", "1.5"]  # coincident points share one label
     assert F.alpha_frontier(None, None) is None
     assert F.alpha_frontier(_sweep({"t0": [{"alpha": 1.0, "target_sr": 0.0, "mean_control_sr": None}]}), None) is None
 
 
-def test_heldout_bars_data(tmp_path):
+def test_heldout_chart_data():
     held = summarize(read_cells(DATA / "heldout_goal10_cells.csv"), seed=0, n_bootstrap=100)
-    fig = F.heldout_bars(held.model_copy(update={"heldout": held.rows, "alpha_star": {"t0": 0.75}}))
-    ax = fig.axes[0]
-    assert [round(b.get_height()) for b in ax.patches] == [78, 65, 48, 65, 4]
-    worst = next(line for line in ax.lines if line.get_marker() == "D")
-    assert list(worst.get_ydata()) == [35, 0, 0, 0, 0]
-    assert "alpha* 0.75" in ax.get_xticklabels()[0].get_text()
+    summary = held.model_copy(update={"heldout": held.rows, "alpha_star": {"t0": 0.75},
+                                      "heldout_baseline": held.baseline})
+    ax = F.heldout_chart(summary).axes[0]
+    series = {line.get_label(): list(line.get_xdata()) for line in ax.lines if not line.get_label().startswith("_")}
+    rows = [r for r in held.rows if r.target_sr is not None]
+    assert series["target at alpha*"] == [r.target_sr for r in rows]
+    assert series["mean control"] == [r.raw_mean_control for r in rows]
+    assert series["worst control"] == [r.worst_control for r in rows]
+    assert series["no-edit target baseline"] == [held.baseline[r.target].sr for r in rows]
+    assert ax.get_xlabel() == "held-out SR %" and ax.get_xlim() == (-3, 103)
+    assert [t.get_text() for t in ax.get_yticklabels()][0] == "t0 (alpha* 0.75)"
 
 
 def test_bad_run_dirs_leave_nothing(tmp_path):
@@ -199,4 +236,4 @@ def test_optional_sections(tmp_path):
         assert "t0 10/20 (50%), t1 18/20 (90%)" in text
         assert "1 episode" in text or "error (excluded from trials): 1" in text
     assert "MuJoCo instability" in page and "MuJoCo instability" in md  # each errored episode's message is shown
-    assert (run / "figures" / "heldout_bars.png").exists()
+    assert (run / "figures" / "heldout_chart.png").exists()

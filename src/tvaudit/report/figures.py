@@ -17,6 +17,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from matplotlib import rc_context
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
@@ -52,7 +53,8 @@ def save(fig: Figure, fmt: str) -> bytes:
     """The figure as PNG, PDF or SVG bytes; PDF and SVG carry no date, so a rerun writes the same bytes."""
     buf = io.BytesIO()
     metadata = {"png": None, "pdf": {"CreationDate": None}, "svg": {"Date": None}}[fmt]
-    fig.savefig(buf, format=fmt, dpi=PNG_DPI, bbox_inches="tight", pad_inches=0.03, metadata=metadata)
+    with rc_context({"svg.hashsalt": "tvaudit"}):  # SVG element ids from a fixed salt, not a random one
+        fig.savefig(buf, format=fmt, dpi=PNG_DPI, bbox_inches="tight", pad_inches=0.03, metadata=metadata)
     return buf.getvalue()
 
 

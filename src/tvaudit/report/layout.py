@@ -10,12 +10,13 @@ import math
 from collections.abc import Sequence
 
 from matplotlib.figure import Figure
-from matplotlib.text import Text
+from matplotlib.text import Annotation, Text
 from matplotlib.transforms import Bbox
 
 # candidate offsets (points) around a marker, nearest first; the far ones get a leader line
-_RINGS = (7, 13, 20, 28, 38)
-_ANGLES = (30, -30, 150, -150, 90, -90, 0, 180, 60, -60, 120, -120)
+_RINGS = (7, 13, 20, 28, 38, 50, 65)
+_ANGLES = (30, -30, 150, -150, 90, -90, 0, 180, 60, -60, 120, -120, 15, -15, 165, -165, 45, -45, 135, -135, 75, -75,
+           105, -105)
 
 
 def _renderer(fig: Figure):
@@ -27,9 +28,16 @@ def text_boxes(fig: Figure) -> list[tuple[Text, Bbox]]:
     renderer = _renderer(fig)
     fig.draw_without_rendering()  # tick labels and layouts are final only after a draw
     hidden = _undrawn_tick_labels(fig)
-    return [(t, t.get_window_extent(renderer)) for t in fig.findobj(Text)
+    return [(t, _box(t, renderer)) for t in fig.findobj(Text)
             if t.get_visible() and t.get_text().strip() and (t.axes is None or t.axes.get_visible())
             and id(t) not in hidden]
+
+
+def _box(text: Text, renderer) -> Bbox:
+    """The text's own box (an annotation's extent would include its leader line)."""
+    if isinstance(text, Annotation):
+        text.update_positions(renderer)  # where its offset puts it, before measuring the text alone
+    return Text.get_window_extent(text, renderer)
 
 
 def _undrawn_tick_labels(fig: Figure) -> set[int]:
@@ -86,7 +94,7 @@ def place_labels(ax, points: Sequence[tuple[float, float, str]], obstacles: Sequ
                                         "shrinkA": 0, "shrinkB": 3}} if ring > _RINGS[1] else {}
                 candidate = ax.annotate(label, (x, y), xytext=(dx, dy), textcoords="offset points", ha=ha, va=va,
                                         annotation_clip=False, **arrow, **text_kw)
-                box = candidate.get_window_extent(renderer)
+                box = _box(candidate, renderer)
                 inside = frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0 and box.y1 <= frame.y1
                 if inside and not any(_intersect(box, t) for t in taken):
                     text = candidate
@@ -97,6 +105,6 @@ def place_labels(ax, points: Sequence[tuple[float, float, str]], obstacles: Sequ
                 break
         if text is None:  # nowhere free: the last resort is the nearest spot, drawn, and the test will say so
             text = ax.annotate(label, (x, y), xytext=(_RINGS[0], _RINGS[0]), textcoords="offset points", **text_kw)
-            taken.append(text.get_window_extent(renderer))
+            taken.append(_box(text, renderer))
         placed.append(text)
     return placed

@@ -57,6 +57,8 @@ def run_facts(summary: Summary) -> list[tuple[str, str]]:
         facts.append(("What", f"audit plan {plan.get('name', '?')!r}: {kinds}"))
     elif run.get("inputs"):
         facts.append(("What", f"{run.get('command', 'counts table')} of " + ", ".join(run["inputs"])))
+    else:
+        facts.append(("What", "a counts table (cells.csv)"))
     facts.append(("Policy", _policy(plan, run)))
     skills = run.get("skills") or summary.tasks
     suite = f"{run['suite']}, " if run.get("suite") else ""
