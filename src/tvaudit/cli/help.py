@@ -60,7 +60,7 @@ def tidy(command, panel: str | None = None):
     subcommands = getattr(command, "commands", None)
     if subcommands:
         for sub in subcommands.values():
-            if panel is None and getattr(sub, "rich_help_panel", None) is None:
+            if panel is None and not isinstance(getattr(sub, "rich_help_panel", None), str):  # typer: a placeholder
                 sub.rich_help_panel = OTHER
             tidy(sub, panel="")
         if panel is None:  # the top level: panels in workflow order, commands in registration order within one

@@ -1,0 +1,70 @@
+"""`tvaudit --help` and every command's help read at 80 columns: no type placeholders, -h, --version,
+commands grouped by workflow, defaults shown; a command another area adds lands in a panel unedited."""
+
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+import typer
+
+from tvaudit import __version__
+from tvaudit.cli import command
+from tvaudit.cli.help import AUDIT, OTHER, tidy
+
+TVAUDIT = [sys.executable, "-c", "from tvaudit.cli import main; main()"]
+PLACEHOLDER = re.compile(r"<(bool|int|float|str|path|Path|list\[[^\]]*\])>|\{[a-z_]+\}")
+
+
+def run(*args, columns=80):
+    env = {**os.environ, "COLUMNS": str(columns), "TERM": "dumb"}
+    return subprocess.run([*TVAUDIT, *args], capture_output=True, text=True, env=env, timeout=120)
+
+
+def every_command_path(cmd, prefix=()):
+    yield prefix
+    for name, sub in (getattr(cmd, "commands", None) or {}).items():
+        yield from every_command_path(sub, (*prefix, name))
+
+
+def test_top_level_help_groups_commands_by_workflow():
+    out = run("-h").stdout
+    panels = re.findall(r"╭─ (.+?) ─", out)
+    assert panels[:2] == ["Options", AUDIT]
+    audit_panel = out.split(f"╭─ {AUDIT} ─")[1].split("╰")[0]
+    assert re.findall(r"│ (\w+) ", audit_panel)[:5] == ["demo", "audit", "resume", "report", "replay"]
+    assert "--version" in out and "--install-completion" not in out
+
+
+@pytest.mark.slow
+def test_no_help_page_has_type_placeholders_or_overflows():
+    for path in every_command_path(command()):
+        proc = run(*path, "--help")
+        assert proc.returncode == 0, (path, proc.stderr)
+        assert not PLACEHOLDER.search(proc.stdout), (path, PLACEHOLDER.search(proc.stdout).group(0))
+        assert max(map(len, proc.stdout.splitlines())) <= 80, path
+
+
+def test_short_help_version_and_usage_names():
+    audit = run("audit", "-h").stdout
+    assert "Usage: tvaudit audit [OPTIONS] PLAN_FILE" in audit
+    assert "--run-dir" in audit and "RUN_DIR" in audit and "$TVAUDIT_CACHE/runs/<plan name>" in audit
+    demo = run("demo", "-h").stdout
+    assert "$TVAUDIT_CACHE/runs/demo" in demo and "~/.cache/tvaudit" in demo
+    assert run("--version").stdout.strip() == f"tvaudit {__version__}"
+
+
+def test_edit_is_a_group():
+    out = run("edit", "-h").stdout
+    assert "apply" in out and "negate" in out and "--spec" not in out
+
+
+def test_a_new_area_needs_no_edit_here():
+    app = typer.Typer()
+    app.command("audit", rich_help_panel=AUDIT)(lambda: None)
+    app.command("diagnose", rich_help_panel="Diagnostics")(lambda: None)
+    app.command("study")(lambda: None)
+    group = tidy(typer.main.get_command(app))
+    assert list(group.commands) == ["audit", "diagnose", "study"]  # known panels first, then the area's, then OTHER
+    assert group.commands["study"].rich_help_panel == OTHER
