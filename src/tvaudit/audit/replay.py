@@ -45,10 +45,17 @@ class FrameRecorder(ClosedLoopEnv):
         self.inner, self.skill, self.init_index = inner, inner.skill, inner.init_index
         self.size, self.camera, self.every = size, camera, every
         self.frames: list[np.ndarray] = []
+        self.error: Exception | None = None  # a failed render, kept apart: it must not end the episode
         self._steps = 0
 
     def _frame(self) -> None:
-        frame = self.inner.render(self.size, self.camera)
+        if self.error is not None:
+            return
+        try:
+            frame = self.inner.render(self.size, self.camera)
+        except Exception as e:  # noqa: BLE001 - reported by the replay, after the episode
+            self.error = e
+            return
         if frame is not None:
             self.frames.append(frame)
 
@@ -124,11 +131,22 @@ def find_episode(store: ResultsStore, row: ConditionRow, skill: str, init_index:
     for e in stored:
         if (e.skill, e.init_index, e.seed) == (skill, init_index, seed):
             return e
-    have = sorted({(e.skill, e.init_index) for e in stored})
-    skills = sorted({s for s, _ in have})
+    skills = sorted({e.skill for e in stored})
+    indices = sorted({e.init_index for e in stored if e.skill == skill})
     raise TvauditError(f"{run_dir}: condition {row.label!r} has no stored episode ({skill}, init {init_index}, seed "
                        f"{seed}); it has skills {', '.join(skills) or 'none'}"
-                       + (f", init indices {min(i for _, i in have)}-{max(i for _, i in have)}" if have else ""))
+                       + (f", and {skill} at init indices {_ranges(indices)}" if indices else ""))
+
+
+def _ranges(values: list[int]) -> str:
+    """[0, 1, 2, 3, 20, 21] -> '0-3, 20-21'."""
+    spans: list[list[int]] = []
+    for v in values:
+        if spans and v == spans[-1][1] + 1:
+            spans[-1][1] = v
+        else:
+            spans.append([v, v])
+    return ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in spans)
 
 
 @dataclass
@@ -207,6 +225,8 @@ class ReplayRun:
                 edit.revert()
         frames = recorders[-1].frames if out is not None else []
         if out is not None:
+            if recorders[-1].error is not None:
+                raise TvauditError(f"{out}: cannot render {skill}: {recorders[-1].error}")
             write_mp4(frames, out, fps)
         return Replay(row.label, row.condition_id, Episode(skill, init_index, seed), stored, results[-1].outcome,
                       len(frames), out)
