@@ -17,9 +17,9 @@ TESTS_DIR = str(Path(__file__).resolve().parents[1])
 TVAUDIT = [sys.executable, "-c", "from tvaudit.cli import main; main()"]
 
 
-def cli(*args, check=True, **kw):
-    env = {**os.environ, "PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.run([*TVAUDIT, *map(str, args)], capture_output=True, text=True, env=env, timeout=300, **kw)
+def cli(*args, check=True, env=None, timeout=300, **kw):
+    env = {**os.environ, **(env or {}), "PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([*TVAUDIT, *map(str, args)], capture_output=True, text=True, env=env, timeout=timeout, **kw)
     if check:
         assert proc.returncode == 0, proc.stdout + proc.stderr
     return proc
@@ -42,7 +42,7 @@ def test_audit_report_resume(tmp_path):
                                          {"kind": "heldout"}], trials=4, heldout_trials=2)
     run = tmp_path / "run"
     out = cli("audit", plan, "--run-dir", run, "--threads", "1")
-    assert "Minimum reporting unit" in out.stdout and "alpha*" in out.stdout
+    assert "Rows: each edit on its target and controls" in out.stdout and "alpha*" in out.stdout
     for f in ("store.sqlite", "cells.csv", "summary.json", "heldout.csv", "sweep.csv", "report.md", "index.html"):
         assert (run / f).exists(), f
     summary = json.loads((run / "summary.json").read_text())
@@ -110,21 +110,40 @@ def test_kill_9_mid_audit_then_resume_equals_uninterrupted(tmp_path):
 
 @pytest.mark.slow
 def test_demo_quick_end_to_end(tmp_path):
-    """The first-contact path: tiny bank (built into the cache on first use), matrix, sweep, alpha*, held-out."""
+    """The first-contact path from an empty cache: the quick bank (built on first use) learns, and its audit
+    shows a separating and a collapsing row; the terminal summary reads at 80 columns; a replayed episode
+    renders to an MP4 and ends as stored; the report embeds the clips."""
+    from tvaudit.bank.build import QUICK_SKILLS
+
     run = tmp_path / "demo"
-    out = cli("demo", "--quick", "--run-dir", run)
-    assert "report:" in out.stdout
+    env = {"TVAUDIT_CACHE": str(tmp_path / "cache")}  # empty: the bank is built here
+    out = cli("demo", "--quick", "--run-dir", run, env=env, timeout=900)
+    assert "…" not in out.stdout and max(map(len, out.stdout.splitlines())) <= 80
     summary = json.loads((run / "summary.json").read_text())
     skills = summary["run"]["skills"]
-    assert len(skills) == 2 and summary["tasks"] == skills
-    assert {c["trials"] for c in summary["cells"]} == {3}
-    assert len(summary["cells"]) == 2 + 2 * 2
-    assert set(summary["sweep"]) == set(skills)
-    assert {r["target"] for r in summary["heldout"]} == set(summary["alpha_star"])
-    html = (run / "index.html").read_text()
-    assert "<img" in html and "data:image/png;base64" in html
+    assert skills == list(QUICK_SKILLS["mt10"]) and summary["tasks"] == skills
+    assert all(b["sr"] >= 80 for b in summary["baseline"].values())  # the bank learns its skills
+    assert {c["trials"] for c in summary["cells"]} == {5} and len(summary["cells"]) == 4 + 4 * 4
+    regimes = [r["regime"] for r in summary["rows"]]
+    assert "separation" in regimes and "global_collapse" in regimes, regimes
+    assert set(summary["sweep"]) == set(skills) and {r["target"] for r in summary["heldout"]} == set(summary["alpha_star"])
     with ResultsStore(run / "store.sqlite") as s:
         assert s.count() == summary["run"]["episodes_stored"]
+    # a replayed episode: the edited target, rendered
+    row = next(r for r in summary["rows"] if r["regime"] == "separation")
+    replay = json.loads(cli("replay", run, "--condition", row["edit"], "--skill", row["target"], "--init", 0,
+                            "-o", tmp_path / "clip.mp4", "--json", env=env).stdout)
+    assert replay["matches"] and replay["stored"] == replay["replayed"]
+    import imageio_ffmpeg
+
+    frames = imageio_ffmpeg.read_frames(str(tmp_path / "clip.mp4"))
+    meta = next(frames)
+    assert meta["size"] == (320, 320) and sum(1 for _ in frames) == replay["frames"] == replay["stored"]["steps"] + 1
+    # the report's clips
+    cli("report", run, "--clips", env=env)
+    clips = json.loads((run / "clips" / "clips.json").read_text())
+    assert len(clips) == 3 and all(c["matches"] for c in clips)
+    assert (run / "index.html").read_text().count("<video") == 3
 
 
 @pytest.mark.slow

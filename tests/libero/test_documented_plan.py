@@ -1,4 +1,4 @@
-"""The README's MergeVLA LIBERO-Goal plan is a valid audit plan over the real suite's skill names."""
+"""The MergeVLA LIBERO-Goal plan of docs/libero.md is a valid audit plan over the real suite's skill names."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import yaml
 from tvaudit.audit.plan import parse_plan
 from tvaudit.audit.runtimes import served_runtime
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "libero.md"
 # the suite's task names in task order 0 (checked against LIBERO in test_libero_env.py)
 GOAL_SKILLS = [
     "open_the_middle_drawer_of_the_cabinet", "put_the_bowl_on_the_stove", "put_the_wine_bottle_on_top_of_the_cabinet",
@@ -20,10 +20,10 @@ GOAL_SKILLS = [
 ]
 
 
-def test_readme_plan_parses_and_names_every_goal_skill(tmp_path):
-    section = README.read_text().split("## LIBERO and large VLAs behind a policy server", 1)[1]
+def test_documented_plan_parses_and_names_every_goal_skill(tmp_path):
+    section = DOC.read_text().split("## The paper's MergeVLA LIBERO-Goal matrix", 1)[1]
     block = re.search(r"```yaml\n(# The paper's MergeVLA.*?)```", section, re.S).group(1)
-    plan = parse_plan(yaml.safe_load(block), "README", root=tmp_path)
+    plan = parse_plan(yaml.safe_load(block), "docs/libero.md", root=tmp_path)
     assert plan.suite == "libero_goal" and plan.trials == 20 and plan.heldout_trials == 20
     assert [e.kind for e in plan.entries] == ["matrix", "sweep", "heldout"] and plan.entries[0].alpha == 1.0
     assert list(plan.checkpoints.vectors) == GOAL_SKILLS
