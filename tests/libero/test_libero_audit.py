@@ -10,6 +10,7 @@ from libero_tiny import IMAGE, RENDER, TinyLiberoPolicy
 from safetensors.torch import save_file
 
 from tvaudit.audit.plan import parse_plan
+from tvaudit.audit.replay import ReplayRun
 from tvaudit.audit.runner import run_audit
 from tvaudit.errors import TvauditError
 from tvaudit.audit.runtimes import served_runtime
@@ -41,6 +42,13 @@ def test_served_libero_matrix_runs_end_to_end(tmp_path):
         }, root=tmp_path)
         summary = run_audit(plan, tmp_path / "run").to_json()
         assert RemotePolicy(server.url).health()["edit"] is None  # every edit was reverted on the server
+        # a stored episode replays through the server with the agentview camera rendered
+        with ReplayRun.open(tmp_path / "run") as r:
+            replay = r.replay(f"neg_{SKILLS[0]}", SKILLS[1], 1, out=tmp_path / "clip.mp4", size=64)
+        assert replay.matches and replay.outcome.steps == replay.stored.steps
+        # a frame after the reset and after every step but the last (the simulator is back in its pool then)
+        assert replay.frames == replay.stored.steps and (tmp_path / "clip.mp4").stat().st_size > 0
+        assert RemotePolicy(server.url).health()["edit"] is None
     with open(tmp_path / "run" / "cells.csv") as f:
         rows = list(csv.DictReader(f))
     # baseline + one negation per target, each evaluated on both skills, 2 trials per cell

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from libero_tiny import IMAGE, RENDER, TinyLiberoPolicy
-from test_readme_plan import GOAL_SKILLS
+from test_documented_plan import GOAL_SKILLS
 
 from tvaudit.envs.libero import AGENTVIEW, MAX_STEPS, NOOP, PROPRIO, WAIT_STEPS, WRIST, LiberoBackend
 from tvaudit.rollout.lockstep import run_lockstep
@@ -32,6 +32,20 @@ def test_each_suite_builds_an_env_from_its_init_states(backend, suite):
     assert obs[AGENTVIEW].std() > 5  # a rendered scene, not a blank frame
     assert env.step(np.zeros(7)) is False
     env.close()
+
+
+def test_render_shows_what_the_policy_sees(backend):
+    from PIL import Image
+
+    env = backend.make_env("libero_goal", GOAL_T0, 2)
+    env.reset()
+    frame = env.render(RENDER)
+    assert frame.shape == (RENDER, RENDER, 3) and frame.dtype == np.uint8
+    seen = env.observe()[AGENTVIEW]  # rendered at RENDER, flipped, resized to IMAGE: the same frame, resized
+    np.testing.assert_array_equal(np.asarray(Image.fromarray(frame).resize((IMAGE, IMAGE), Image.LANCZOS)), seen)
+    np.testing.assert_array_equal(env.render(RENDER), frame)  # rendering reads the state, never changes it
+    env.close()
+    assert env.render(RENDER) is None  # the episode's simulator is back in the pool
 
 
 def test_goal_suite_task_order_and_bad_indices(backend):
