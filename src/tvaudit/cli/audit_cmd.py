@@ -10,7 +10,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -18,12 +18,12 @@ from rich.markup import escape
 
 from tvaudit.cli.help import AUDIT
 
-ExecutorOpt = Annotated[Optional[str], typer.Option(
+ExecutorOpt = Annotated[str | None, typer.Option(
     "--executor", help="Where episodes run: local, process or ray. Default: process (one worker per CPU) for a "
                        "bank or checkpoints, local for a custom runtime (a served policy takes one worker per server).")]
-WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Worker processes / Ray actors (process: one "
+WorkersOpt = Annotated[int | None, typer.Option("--workers", help="Worker processes / Ray actors (process: one "
                                                                     "per CPU, ray: one per cluster CPU).")]
-AddressOpt = Annotated[Optional[str], typer.Option("--address", help="Ray cluster to join (e.g. auto); default: "
+AddressOpt = Annotated[str | None, typer.Option("--address", help="Ray cluster to join (e.g. auto); default: "
                                                                      "a local Ray.")]
 ThreadsOpt = Annotated[int, typer.Option("--threads", help="torch threads per rollout worker while it runs episodes "
                                                            "(the embedded policy is small: 1 is fastest).")]
@@ -33,11 +33,22 @@ ClipsOpt = Annotated[bool, typer.Option("--clips", help="Also replay and render 
                                                        "the report (clips/).")]
 
 
+# The demo's diagnostics (issue 13): every probe with its defaults, and five edit paths restricted to the VLM
+# weights as in the paper's path figure (their conditions are then not the sweep's, so cells.csv, sweep.csv and
+# heldout.csv keep their bytes), on 4 beta points and 10 init indices per point: 600 more episodes.
+DEMO_DIAGNOSTICS = [{"kind": k} for k in ("alignment", "calibration", "cka", "sharpness", "interference",
+                                          "action_agreement", "energy")] + [
+    {"kind": "path", "components": ["vlm"], "betas": [0.0, 0.5, 1.0, 1.5], "trials": 10}]
+
+
 def demo_plan(quick: bool):
-    """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out."""
+    """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out, and the
+    diagnostics (the quick demo leaves them out)."""
+    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.plan import parse_plan
 
-    entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"}]
+    entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"},
+               *DEMO_DIAGNOSTICS]
     if quick:
         return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "quick"}, "trials": 5,
                            "heldout_trials": 5, "entries": [{"kind": "matrix"},
@@ -67,18 +78,22 @@ def _clips(run_dir: Path, summary, err: Console) -> None:
 
 def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address: str | None, threads: int,
          as_json: bool, extend: bool = False, clips: bool = False) -> None:
-    from tvaudit.audit.runner import Audit
+    from tvaudit.audit.runner import Audit, report_run
+    from tvaudit.cli.diagnose_cmd import run_diagnostics
     from tvaudit.cli.progress import RoundProgress
     from tvaudit.cli.terminal import print_summary
+    from tvaudit.diagnostics.run import check_before_audit
     from tvaudit.rollout.store import ResultsStore
 
     err, out = Console(stderr=True, soft_wrap=True), Console()
     t0 = time.perf_counter()
     executor = executor or default_executor(plan)
-    audit = Audit(plan, run_dir, executor, workers, address, torch_threads=threads, extend=extend,
-                  log=lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False))
+    log = lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False)  # noqa: E731
+    audit = Audit(plan, run_dir, executor, workers, address, torch_threads=threads, extend=extend, log=log)
     err.print(f"[bold]audit[/] {escape(plan.name)} -> {escape(str(run_dir))} ({executor} executor); preparing the "
               "bank (built on first use), the policy and the plan's checks", highlight=False)
+    diagnosed = check_before_audit(plan, log)  # a bad layer or component fails before any rollout
+    audit.report = not diagnosed  # the report waits for the diagnostics' sections
     progress = RoundProgress(err)
     audit.on_progress = progress
     try:
@@ -94,6 +109,14 @@ def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address
         sys.exit(130)
     finally:
         progress.close()
+    if diagnosed:
+        try:
+            run_diagnostics(run_dir, err, defaults=False)
+        except KeyboardInterrupt:
+            err.print(f"\n[yellow]interrupted[/] in the diagnostics (finished probes are stored); continue "
+                      f"with `tvaudit diagnose {run_dir}`", highlight=False)
+            sys.exit(130)
+        report_run(run_dir)
     if clips:
         _clips(run_dir, summary, err)
     if as_json:
@@ -108,7 +131,7 @@ def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address
 
 
 def demo(
-    run_dir: Annotated[Optional[Path], typer.Option(
+    run_dir: Annotated[Path | None, typer.Option(
         "--run-dir", help="Run directory. Default: $TVAUDIT_CACHE/runs/demo (or demo-quick), where TVAUDIT_CACHE "
                           "defaults to ~/.cache/tvaudit.")] = None,
     quick: Annotated[bool, typer.Option(
@@ -134,7 +157,7 @@ def demo(
 
 def audit(
     plan_file: Annotated[Path, typer.Argument(help="Audit plan (YAML).")],
-    run_dir: Annotated[Optional[Path], typer.Option(
+    run_dir: Annotated[Path | None, typer.Option(
         "--run-dir", help="Run directory (store, tables, report). Default: $TVAUDIT_CACHE/runs/<plan name>, where "
                           "TVAUDIT_CACHE defaults to ~/.cache/tvaudit.")] = None,
     executor: ExecutorOpt = None,
@@ -148,6 +171,7 @@ def audit(
     = False,
 ) -> None:
     """Run an audit plan; a run directory that already holds this plan is resumed."""
+    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.plan import load_plan
     from tvaudit.paths import cache_dir
 
@@ -164,6 +188,7 @@ def resume(
     as_json: JsonOpt = False,
 ) -> None:
     """Finish an interrupted run: roll out only the episodes its store lacks, then rewrite the outputs."""
+    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.runner import stored_plan
 
     _run(stored_plan(run_dir), run_dir, executor, workers, address, threads, as_json)
@@ -172,6 +197,7 @@ def resume(
 def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json.")],
            clips: ClipsOpt = False) -> None:
     """Rewrite report.md, figures and index.html of a run directory (no rollouts; --clips replays a few)."""
+    import tvaudit.diagnostics  # noqa: F401  (its entry kinds render the diagnostics sections)
     from tvaudit.audit.runner import report_run
     from tvaudit.report import load_summary
 

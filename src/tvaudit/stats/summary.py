@@ -72,7 +72,7 @@ def summarize(
     separation_grid: Sequence[float] = (30.0, 35.0, 40.0, 45.0, 50.0),
     suppressed_grid: Sequence[float] = (10.0, 15.0, 20.0, 25.0, 30.0),
 ) -> Summary:
-    """The summary of a counts table (schema `tvaudit.summary/1`, see README and stats.schema).
+    """The summary of a counts table (schema `tvaudit.summary/1`, see docs/reports.md and stats.schema).
 
     One row per non-baseline edit, in order of first appearance; tasks in the
     baseline's order. An edit without a target gets its control metrics over
