@@ -185,6 +185,7 @@ class Audit:
                 executor.close()
             if store is not None:
                 store.close()
+            runtime.policy.close()  # a served policy's claim is released now, not when its lease lapses
         if self.report:
             from tvaudit.report import write_report
 
