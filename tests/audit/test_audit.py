@@ -237,13 +237,19 @@ def test_plan_yaml_relative_paths(tmp_path):
 
 
 @pytest.mark.slow
-def test_driver_releases_its_policy_when_workers_hold_their_own(tmp_path):
+def test_driver_releases_its_policy_when_workers_hold_their_own(tmp_path, monkeypatch):
     from rollout.pointmass import GainPolicy
 
     plan = parse_plan(plan_dict(tmp_path, entries=[{"kind": "matrix"}]))
     GainPolicy.instances.clear()
+    open_at_predict = []
+    predict = GainPolicy.predict
+    monkeypatch.setattr(GainPolicy, "predict", lambda self, *a: (open_at_predict.append(not self.closed),
+                                                                 predict(self, *a))[1])
     Audit(plan, tmp_path / "local", report=False).run()
-    assert [p.closed for p in GainPolicy.instances] == [False]  # the local executor rolls out on the driver's policy
+    assert open_at_predict and all(open_at_predict)  # the local executor rolls out on the driver's policy
+    assert [p.closed for p in GainPolicy.instances] == [True]  # and releases it when the run ends
+    monkeypatch.undo()
     GainPolicy.instances.clear()
     Audit(plan, tmp_path / "process", executor="process", workers=2, report=False).run()
     assert [p.closed for p in GainPolicy.instances] == [True]  # e.g. a served policy's claim, free for a worker
