@@ -112,8 +112,8 @@ class BankConfig(BaseModel):
     @classmethod
     def quick(cls, suite: str = "mt10", head: str = "l1", goal: str = "multitask") -> BankConfig:
         """The quick demo's bank: four skills, theta_base on twelve pretrain tasks, a narrow net and short
-        training, no DAgger; it builds in under a minute on two cores and, unlike `tiny`, it learns (its goal
-        and experts solve their skills' episodes)."""
+        training, no DAgger; it builds in minutes where the full bank takes a quarter hour and, unlike `tiny`,
+        it learns (its goal and experts solve their skills' episodes)."""
         return cls(suite=suite, policy=PolicyConfig(head=head, width=128, depth=4, proprio_width=32, head_width=128),
                    goal=goal, skills=QUICK_SKILLS.get(suite), pretrain_skills=QUICK_PRETRAIN, pretrain_demos=3,
                    suite_demos=15, batch_size=128, base_steps=1000, goal_steps=600, expert_steps=200,

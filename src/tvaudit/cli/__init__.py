@@ -18,7 +18,7 @@ from tvaudit.errors import TvauditError, TvauditWarning
 app = typer.Typer(
     name="tvaudit",
     help="Edit robot policies with task vectors and audit every edit in closed loop. Start with `tvaudit demo "
-         "--quick` (about a minute), then `tvaudit demo` (the full mt10 audit).",
+         "--quick` (a first report in minutes), then `tvaudit demo` (the full mt10 audit).",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,

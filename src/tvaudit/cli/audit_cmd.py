@@ -135,8 +135,8 @@ def demo(
         "--run-dir", help="Run directory. Default: $TVAUDIT_CACHE/runs/demo (or demo-quick), where TVAUDIT_CACHE "
                           "defaults to ~/.cache/tvaudit.")] = None,
     quick: Annotated[bool, typer.Option(
-        "--quick", help="The quick bank (four mt10 skills, built in under a minute), 5 trials per cell: about a "
-                        "minute and a half from nothing.")] = False,
+        "--quick", help="The quick bank (four mt10 skills that learn, built in minutes), 5 trials per cell: a "
+                        "first report with separating and collapsing rows.")] = False,
     executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     threads: ThreadsOpt = 1,
