@@ -198,3 +198,55 @@ def test_quat_from_xmat_is_scipys_bitwise():
         np.testing.assert_array_equal(quat_from_xmat(m.reshape(-1)), want)
         branches.add(int(np.argmax([m[0, 0], m[1, 1], m[2, 2], np.trace(m)])))
     assert branches == {0, 1, 2, 3}
+
+
+RENDER_SCRIPT = """
+import json, sys
+import numpy as np
+from tvaudit.envs.render import choose_gl
+choose_gl()
+from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
+from tvaudit.errors import TvauditError
+
+def run(render):
+    b = MetaWorldBackend()
+    env = b.make_env("mt10", "drawer-open", 3)
+    expert = scripted_expert("drawer-open")
+    env.reset()
+    frames, states = [], []
+    for _ in range(40):
+        obs = env.observe()["state"]
+        states.append(obs.tobytes())
+        if render:
+            frames.append(env.render(64))
+        env.step(expert.get_action(obs.astype(np.float64)))
+    try:
+        env.render(64, camera="nope")
+        bad = None
+    except TvauditError as e:
+        bad = str(e)
+    env.close()
+    return frames, states, bad
+
+frames, with_render, bad = run(True)
+_, without, _ = run(False)
+print(json.dumps({"same": with_render == without, "shape": list(frames[0].shape), "dtype": str(frames[0].dtype),
+                  "moves": bool(np.abs(frames[0].astype(int) - frames[-1].astype(int)).sum() > 0),
+                  "std": float(frames[0].std()), "bad": bad}))
+"""
+
+
+@pytest.mark.slow
+def test_rendering_reads_the_simulation_and_never_changes_it():
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # a fresh process chooses its GL backend
+    proc = subprocess.run([sys.executable, "-c", RENDER_SCRIPT], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert seen["same"]  # the states the policy sees are bitwise the same with and without rendering
+    assert seen["shape"] == [64, 64, 3] and seen["dtype"] == "uint8" and seen["std"] > 5 and seen["moves"]
+    assert "no camera 'nope'" in seen["bad"] and "corner" in seen["bad"]

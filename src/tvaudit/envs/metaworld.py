@@ -32,6 +32,7 @@ from collections import defaultdict
 import numpy as np
 
 from tvaudit.envs.base import ClosedLoopEnv, EnvBackend, Skill, Suite
+from tvaudit.envs.render import check_gl
 from tvaudit.errors import TvauditError
 
 DEFAULT_CAMERA = "corner"  # the table, the arm and the object from the front corner
@@ -353,6 +354,7 @@ class MetaWorldEnv(ClosedLoopEnv):
         if camera not in names:
             raise TvauditError(f"no camera {camera!r} in Meta-World's {self.skill}; cameras: {', '.join(names)}")
         if self._renderer is None or self._renderer_size != size:
+            check_gl()
             if self._renderer is not None:
                 self._renderer.close()
             self._sim.model.vis.quality.offsamples = 0  # visual only: the physics never reads it

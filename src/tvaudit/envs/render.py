@@ -30,3 +30,16 @@ def choose_gl() -> str:
         os.environ["MUJOCO_GL"] = "egl" if _egl_works() else "osmesa"
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     return os.environ["MUJOCO_GL"]
+
+
+def check_gl() -> None:
+    """Raise a clear error when MuJoCo was imported with another GL backend than MUJOCO_GL names now (it
+    would fail later, e.g. with GLFW on a headless machine)."""
+    from mujoco import gl_context
+
+    from tvaudit.errors import TvauditError
+
+    chosen = choose_gl()
+    if gl_context._MUJOCO_GL != chosen:
+        raise TvauditError(f"MuJoCo was imported with MUJOCO_GL={gl_context._MUJOCO_GL or '(unset)'}, before "
+                           f"rendering chose {chosen}; set MUJOCO_GL={chosen} before starting Python")
