@@ -137,7 +137,9 @@ def demo(
     quick: Annotated[bool, typer.Option(
         "--quick", help="The quick bank (four mt10 skills that learn, built in minutes), 5 trials per cell: a "
                         "first report with separating and collapsing rows.")] = False,
-    executor: ExecutorOpt = None,
+    executor: Annotated[str | None, typer.Option(
+        "--executor", help="Where episodes run: local, process or ray. Default: process, one worker per CPU "
+                           "(local with --quick: its audit is too short to repay starting workers).")] = None,
     workers: WorkersOpt = None,
     threads: ThreadsOpt = 1,
     as_json: JsonOpt = False,

@@ -17,15 +17,19 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.stats.schema import RowSummary, Summary
-from tvaudit.stats.taxonomy import REGIME
+from tvaudit.stats.taxonomy import REGIME, REGIMES
 
-# short regime names for the terminal (the report spells them out)
-REGIME_SHORT = {"separation": "separation", "resistant": "resistant", "global_collapse": "collapse",
-                "non_diagnostic": "non-diag"}
 COLUMNS = ("x/n", "SR % [95% CI]", "ctrl", "CR", "worst", "Sel", "regime")
+
+
+def regime_short(name: str | None) -> str:
+    """A regime's label as the terminal prints it: its last word (`collapse` for global collapse)."""
+    return "-" if name not in REGIME else REGIME[name].label.split()[-1]
+
+
 LEGEND = ("x/n, SR: the target skill under its own edit; ctrl: raw mean control SR %; CR: normalized control "
-          "retention % (mean SR_ij / b_j); worst: lowest control SR %; Sel: selectivity, pp; collapse = global "
-          "collapse; non-diag = target baseline below the floor")
+          "retention % (mean SR_ij / b_j); worst: lowest control SR %; Sel: selectivity, pp; "
+          + "; ".join(f"{regime_short(r.name)} = {r.label}" for r in REGIMES if regime_short(r.name) != r.label))
 
 
 STOP_WORDS = {"a", "an", "and", "at", "from", "in", "into", "of", "on", "onto", "the", "to"}
@@ -66,7 +70,7 @@ def row_cells(r: RowSummary) -> list[str]:
     sr = "-" if r.target_sr is None else f"{r.target_sr:.0f} [{r.target_ci[0]:.0f}, {r.target_ci[1]:.0f}]"
     sel = "-" if r.sel is None else f"{r.sel:+.0f}"
     return [xn, sr, _pct(r.raw_mean_control), _pct(r.normalized_retention), _pct(r.worst_control), sel,
-            REGIME_SHORT.get(r.regime or "", "-")]
+            regime_short(r.regime)]
 
 
 def row_name(r: RowSummary, rows: Sequence[RowSummary]) -> str:
@@ -121,7 +125,7 @@ def print_summary(summary: Summary, console: Console, title: str = "Rows: each e
         console.print(rows_table(held, f"Held-out validation at alpha*{split}", labels, alpha))
     print_legend(labels, console)
     console.print(LEGEND, highlight=False, markup=False, style="dim")
-    regimes = ", ".join(f"{REGIME_SHORT[k]} {v}" for k, v in summary.regime_counts.items())
+    regimes = ", ".join(f"{regime_short(k)} {v}" for k, v in summary.regime_counts.items())
     off = "-" if summary.offdiag_mean is None else f"{summary.offdiag_mean:.1f}%"
     cr = "-" if summary.separation_cr_mean is None else f"{summary.separation_cr_mean:.1f}%"
     console.print(f"regimes: {regimes}; off-diagonal mean SR {off} over {summary.offdiag_cells} cells; "

@@ -193,9 +193,8 @@ def index_html(summary: Summary, figures: Mapping[str, bytes | None], notes: lis
         if content:
             body.append((s.title, content))
     if clips:
-        body.append(("Rollout clips", "<p>Stored episodes replayed deterministically (the replayed outcome "
-                     "matches the stored one); chosen by a fixed rule: the target with the highest Sel, its "
-                     "baseline and edited episode, and the edit's worst control.</p>"
+        body.append(("Rollout clips", "<p>Stored episodes, replayed and rendered offscreen; each caption says what "
+                     "the clip shows and whether the replay ended as the stored episode.</p>"
                      + "\n".join(clip_html(c) for c in clips)))
     if summary.errors:
         body.append(("Errored episodes", f"<p class='note'>{len(summary.errors)} episode(s) raised an error and are "
