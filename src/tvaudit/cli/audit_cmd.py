@@ -90,8 +90,8 @@ def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address
     executor = executor or default_executor(plan)
     log = lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False)  # noqa: E731
     audit = Audit(plan, run_dir, executor, workers, address, torch_threads=threads, extend=extend, log=log)
-    err.print(f"[bold]audit[/] {escape(plan.name)} -> {escape(str(run_dir))} ({executor} executor); preparing the "
-              "bank (built on first use), the policy and the plan's checks", highlight=False)
+    err.print(f"[bold]audit[/] {escape(plan.name)} -> {escape(str(run_dir))} ({executor} executor)", highlight=False)
+    err.print("preparing: the bank (built on first use), the policy, the plan's checks", highlight=False)
     diagnosed = check_before_audit(plan, log)  # a bad layer or component fails before any rollout
     audit.report = not diagnosed  # the report waits for the diagnostics' sections
     progress = RoundProgress(err)
