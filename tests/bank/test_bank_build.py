@@ -227,3 +227,16 @@ def test_dagger_keeps_the_best_measured_round(tmp_path, monkeypatch):
     assert rises.manifest["dagger_selected"]["goal"] == 1
     trained = load_file(str(rises.goal))
     assert any(not torch.equal(trained[k], bc_only[k]) for k in trained)
+
+
+def test_every_preset_is_a_plan_choice():
+    from typing import get_args
+
+    from tvaudit.audit.plan import BankSource
+    from tvaudit.bank.build import PRESETS, QUICK_SKILLS
+
+    assert set(get_args(BankSource.model_fields["config"].annotation)) == set(PRESETS)
+    assert PRESETS["default"]("mt10", "l1", "multitask") == BankConfig()  # the full bank's key is unchanged
+    quick = PRESETS["quick"]("mt10", "flow", "multitask")
+    assert quick.skills == QUICK_SKILLS["mt10"] and len(quick.skills) == 4 and quick.policy.head == "flow"
+    assert PRESETS["quick"]("button", "l1", "multitask").skills is None  # the whole (four-skill) suite
