@@ -137,7 +137,7 @@ def test_e1_and_relearning_tables_are_the_stored_episodes_counted_by_hand(tiny, 
 
     rl = summary.section("relearn")
     negated, base = rl["starts"]["negated"], rl["starts"]["base"]
-    assert [c["k"] for c in negated["curve"]] == [0, 3]
+    assert [c["k"] for c in negated["curve"]] == [c["k"] for c in base["curve"]] == [0, 3]
     assert negated["curve"][1]["successes"] == relearn[("negated@3", "reach")][0]
     assert negated["controls"]["cells"]["push"]["trials"] == 2
     for p in rl["paired"]:

@@ -188,16 +188,16 @@ def test_cli_build_info_eval(tiny, cache, monkeypatch):
 
     monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
     runner = CliRunner()
-    res = runner.invoke(app, ["bank", "build", "--tiny"])
+    res = runner.invoke(app, ["bank", "build", "--config", "tiny"])
     assert res.exit_code == 0, res.output
     assert str(tiny.root) in res.output
-    res = runner.invoke(app, ["bank", "info", "--tiny"])
+    res = runner.invoke(app, ["bank", "info", "--config", "tiny"])
     assert res.exit_code == 0 and "experts/reach" in res.output
-    res = runner.invoke(app, ["bank", "eval", "--tiny", "--indices", "0-0", "--json", str(cache / "rows.json")])
+    res = runner.invoke(app, ["bank", "eval", "--config", "tiny", "--indices", "0-0", "--json", str(cache / "rows.json")])
     assert res.exit_code == 0, res.output
     rows = json.loads((cache / "rows.json").read_text())
     assert len(rows) == 6 and {r["model"] for r in rows} == {"goal", "base", "expert"}
-    res = runner.invoke(app, ["bank", "eval", "--tiny", "--indices", "5-2"])
+    res = runner.invoke(app, ["bank", "eval", "--config", "tiny", "--indices", "5-2"])
     assert res.exit_code != 0 and "need 0 <= a <= b" in str(res.exception)
 
 
@@ -227,3 +227,16 @@ def test_dagger_keeps_the_best_measured_round(tmp_path, monkeypatch):
     assert rises.manifest["dagger_selected"]["goal"] == 1
     trained = load_file(str(rises.goal))
     assert any(not torch.equal(trained[k], bc_only[k]) for k in trained)
+
+
+def test_every_preset_is_a_plan_choice():
+    from typing import get_args
+
+    from tvaudit.audit.plan import BankSource
+    from tvaudit.bank.build import PRESETS, QUICK_SKILLS
+
+    assert set(get_args(BankSource.model_fields["config"].annotation)) == set(PRESETS)
+    assert PRESETS["default"]("mt10", "l1", "multitask") == BankConfig()  # the full bank's key is unchanged
+    quick = PRESETS["quick"]("mt10", "flow", "multitask")
+    assert quick.skills == QUICK_SKILLS["mt10"] and len(quick.skills) == 4 and quick.policy.head == "flow"
+    assert PRESETS["quick"]("button", "l1", "multitask").skills is None  # the whole (four-skill) suite

@@ -1,7 +1,12 @@
-"""`tvaudit demo | audit | resume | report`: closed-loop audits into a run directory."""
+"""`tvaudit demo | audit | resume | report`: closed-loop audits into a run directory.
+
+Results go to stdout (the row tables, or summary.json with --json), progress and logs to stderr,
+so `tvaudit audit plan.yaml --json > summary.json` keeps a clean file and still shows progress.
+"""
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 import time
@@ -11,23 +16,22 @@ from typing import Annotated
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 
-ExecutorOpt = Annotated[str, typer.Option("--executor", help="Where episodes run: local, process or ray.")]
+from tvaudit.cli.help import AUDIT
+
+ExecutorOpt = Annotated[str | None, typer.Option(
+    "--executor", help="Where episodes run: local, process or ray. Default: process (one worker per CPU) for a "
+                       "bank or checkpoints, local for a custom runtime (a served policy takes one worker per server).")]
 WorkersOpt = Annotated[int | None, typer.Option("--workers", help="Worker processes / Ray actors (process: one "
                                                                     "per CPU, ray: one per cluster CPU).")]
 AddressOpt = Annotated[str | None, typer.Option("--address", help="Ray cluster to join (e.g. auto); default: "
                                                                      "a local Ray.")]
-ThreadsOpt = Annotated[int | None, typer.Option("--threads", help="torch threads per rollout worker while it "
-                                                                   "runs episodes (default: torch's own).")]
-RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Run directory (store, tables, report).")]
+ThreadsOpt = Annotated[int, typer.Option("--threads", help="torch threads per rollout worker while it runs episodes "
+                                                           "(the embedded policy is small: 1 is fastest).")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print summary.json to stdout instead of the tables.")]
+ClipsOpt = Annotated[bool, typer.Option("--clips", help="Also replay and render a few stored episodes (the best "
+                                                       "separating target: baseline, edited, worst control) into "
+                                                       "the report (clips/).")]
 
 
 # The demo's diagnostics (issue 13): every probe with its defaults, and five edit paths restricted to the VLM
@@ -48,38 +52,18 @@ def demo_plan(quick: bool):
     entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"},
                {"kind": "unlearn", "steps": [2000]}, {"kind": "relearn"}, *DEMO_DIAGNOSTICS]
     if quick:
-        return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "tiny"}, "trials": 3,
-                           "heldout_trials": 3, "entries": [{"kind": "matrix"},
+        return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "quick"}, "trials": 5,
+                           "heldout_trials": 5, "entries": [{"kind": "matrix"},
                                                             {"kind": "sweep", "alphas": [0.5, 1.0, 1.5]},
                                                             {"kind": "heldout"}]}, "demo --quick")
     return parse_plan({"name": "demo", "suite": "mt10", "bank": {"config": "default"}, "trials": 20,
                        "heldout_trials": 20, "entries": entries}, "demo")
 
 
-class _Bar:
-    """A rich progress bar per phase: episodes done / to do, success so far, ETA."""
-
-    def __init__(self, console: Console):
-        self.console = console
-        self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("success {task.fields[sr]}"), TextColumn("errors {task.fields[err]}"),
-                                 TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console)
-        self.tasks: dict[str, int] = {}
-
-    def __call__(self, phase: str, p) -> None:
-        todo = p.total - p.skipped
-        if phase not in self.tasks:
-            note = f" ({p.skipped} already stored)" if p.skipped else ""
-            self.tasks[phase] = self.progress.add_task(phase + note, total=max(todo, 1), sr="-", err=0)
-        sr = f"{100.0 * p.successes / p.done:.0f}%" if p.done else "-"
-        self.progress.update(self.tasks[phase], completed=p.done if todo else 1, sr=sr, err=p.errors)
-
-    def __enter__(self):
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.progress.stop()
+def default_executor(plan) -> str:
+    """The demo's choice: the audit is simulator-bound and its episodes independent, so one process per core
+    (the results are the same on every executor); a custom runtime's policy may be one served process."""
+    return "local" if plan.runtime is not None else "process"
 
 
 class _ConsoleLog(logging.Handler):
@@ -91,104 +75,120 @@ class _ConsoleLog(logging.Handler):
         self.console.print(f"[dim]{escape(record.getMessage())}[/]", highlight=False)
 
 
-def _run(plan, run_dir: Path, executor: str, workers: int | None, address: str | None,
-         threads: int | None = None) -> None:
-    from tvaudit.audit.runner import Audit, report_run
+def _clips(run_dir: Path, summary, err: Console) -> None:
+    """Render the report's clips (audit.clips) and rewrite the report with them."""
+    from tvaudit.audit.clips import render_clips
+    from tvaudit.audit.runner import report_run
+
+    replays = render_clips(run_dir, summary, log=lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False))
+    report_run(run_dir)
+    if not all(r.matches for r in replays):
+        err.print("[bold yellow]a replayed clip did not end as its stored episode[/] (its caption says so)",
+                  highlight=False)
+
+
+def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address: str | None, threads: int,
+         as_json: bool, extend: bool = False, clips: bool = False) -> None:
+    from tvaudit.audit.runner import Audit, check_executor, report_run
     from tvaudit.cli.diagnose_cmd import run_diagnostics
+    from tvaudit.cli.progress import RoundProgress
+    from tvaudit.cli.terminal import print_summary
     from tvaudit.diagnostics.run import check_before_audit
     from tvaudit.rollout.store import ResultsStore
 
-    console = Console()
+    err, out = Console(stderr=True, soft_wrap=True), Console()
     t0 = time.perf_counter()
-    console.print(f"[bold]audit[/] {plan.name} -> {run_dir}", highlight=False)
-    log = lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False)
-    # a bad layer or component fails before any rollout
-    diagnosed = check_before_audit(plan, log)
-    trained = _ConsoleLog(console)  # what the removal / relearning kinds train, as they train it
+    executor = executor or default_executor(plan)
+    log = lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False)  # noqa: E731
+    check_executor(executor, workers)
+    err.print(f"[bold]audit[/] {escape(plan.name)} -> {escape(str(run_dir))} ({executor} executor)", highlight=False)
+    err.print("preparing: the bank (built on first use), the policy, the plan's checks", highlight=False)
+    diagnosed = check_before_audit(plan, log)  # a bad layer or component fails before any rollout
+    progress = RoundProgress(err)
+    # when diagnostics run, the report waits for their sections
+    audit = Audit(plan, run_dir, executor, workers, address, on_progress=progress, report=not diagnosed, log=log,
+                  torch_threads=threads, extend=extend)
+    trained = _ConsoleLog(err)  # what the removal / relearning kinds train, as they train it
     logging.getLogger("tvaudit.training").addHandler(trained)
     logging.getLogger("tvaudit.training").setLevel(logging.INFO)
     try:
-        with _Bar(console) as bar:
-            summary = Audit(plan, run_dir, executor, workers, address, on_progress=bar, torch_threads=threads,
-                            report=not diagnosed, log=log).run()
+        summary = audit.run()
     except KeyboardInterrupt:
+        progress.close()
         n = 0
         if (run_dir / "store.sqlite").exists():
             with ResultsStore(run_dir / "store.sqlite") as store:
                 n = store.count()
-        console.print(f"\n[yellow]interrupted[/]: {n} episodes are stored in {run_dir / 'store.sqlite'}; "
-                      f"continue with `tvaudit resume {run_dir}`", highlight=False)
+        err.print(f"\n[yellow]interrupted[/]: {n} episodes are stored in {run_dir / 'store.sqlite'}; "
+                  f"continue with `tvaudit resume {run_dir}`", highlight=False)
         sys.exit(130)
     finally:
+        progress.close()
         logging.getLogger("tvaudit.training").removeHandler(trained)
     if diagnosed:
         try:
-            run_diagnostics(run_dir, console, defaults=False)
+            run_diagnostics(run_dir, err, defaults=False)
         except KeyboardInterrupt:
-            console.print(f"\n[yellow]interrupted[/] in the diagnostics (finished probes are stored); continue "
-                          f"with `tvaudit diagnose {run_dir}`", highlight=False)
+            err.print(f"\n[yellow]interrupted[/] in the diagnostics (finished probes are stored); continue "
+                      f"with `tvaudit diagnose {run_dir}`", highlight=False)
             sys.exit(130)
         report_run(run_dir)
-    _print_final(summary, console)
-    console.print(f"done in {time.perf_counter() - t0:.0f} s; report: {run_dir / 'index.html'}", highlight=False)
-
-
-def _print_final(summary, console: Console) -> None:
-    from tvaudit.cli.stats_cmd import print_summary
-
-    print_summary(summary, console)
-    if summary.alpha_star:
-        console.print("[bold]alpha*:[/] " + ", ".join(f"{t} {a:g}" for t, a in summary.alpha_star.items()),
-                      highlight=False)
-    for r in summary.heldout:
-        cr = r.normalized_retention
-        console.print(f"[bold]held-out[/] {r.edit}: target {r.target_sr:.0f}%, normalized control retention "
-                      f"{'n/a' if cr is None else f'{cr:.0f}%'}, worst control {r.worst_control:.0f}%",
-                      highlight=False)
-    for target, entry in ((summary.section("e1") or {}).get("targets") or {}).items():
-        for r in entry["rows"][1:]:
-            cr = r["normalized_retention"]
-            ctrl = r["raw_mean_control"]
-            console.print(f"[bold]E1[/] {target} {r['label']}: target {r['target']['successes']}/{r['target']['trials']}, "
-                          f"mean control {'n/a' if ctrl is None else f'{ctrl:.0f}%'}, normalized retention "
-                          f"{'n/a' if cr is None else f'{cr:.0f}%'} ({r['data']})", highlight=False)
-    for start, entry in ((summary.section("relearn") or {}).get("starts") or {}).items():
-        curve = ", ".join(f"k={c['k']} {c['successes']}/{c['trials']}" for c in entry["curve"])
-        console.print(f"[bold]relearn[/] {summary.section('relearn')['target']} from {start}: {curve}", highlight=False)
-    if summary.errors:
-        console.print(f"[yellow]{len(summary.errors)} episodes errored twice[/] (env/physics exceptions, non-finite "
+    if clips:
+        _clips(run_dir, summary, err)
+    if as_json:
+        typer.echo(json.dumps(summary.to_json(), indent=2))
+    else:
+        print_summary(summary, out)
+        if summary.errors:
+            out.print(f"[yellow]{len(summary.errors)} episodes errored twice[/] (env/physics exceptions, non-finite "
                       "actions; excluded from trials, listed under `errors` in summary.json)", highlight=False)
+    (err if as_json else out).print(f"done in {time.perf_counter() - t0:.0f} s; full matrix and figures: "
+                                    f"{run_dir / 'index.html'} (and report.md)", highlight=False)
 
 
 def demo(
-    run_dir: RunDirOpt = None,
-    quick: Annotated[bool, typer.Option("--quick", help="Tiny bank, two skills, 3 trials per cell (about a minute).")]
-    = False,
+    run_dir: Annotated[Path | None, typer.Option(
+        "--run-dir", help="Run directory. Default: $TVAUDIT_CACHE/runs/demo (or demo-quick), where TVAUDIT_CACHE "
+                          "defaults to ~/.cache/tvaudit.")] = None,
+    quick: Annotated[bool, typer.Option(
+        "--quick", help="The quick bank (four mt10 skills that learn, built in minutes), 5 trials per cell: a "
+                        "first report with separating and collapsing rows.")] = False,
     executor: Annotated[str | None, typer.Option(
-        "--executor", help="Where episodes run: local, process or ray (default: process, one worker per CPU; "
-                           "local with --quick).")] = None,
+        "--executor", help="Where episodes run: local, process or ray. Default: process, one worker per CPU "
+                           "(local with --quick: its audit is too short to repay starting workers).")] = None,
     workers: WorkersOpt = None,
-    threads: Annotated[int, typer.Option("--threads", help="torch threads per rollout worker (the demo's policy is "
-                                                           "small: 1 is fastest).")] = 1,
+    threads: ThreadsOpt = 1,
+    as_json: JsonOpt = False,
+    clips: ClipsOpt = False,
 ) -> None:
-    """From nothing: build (or reuse) the embedded mt10 bank, run the baseline, the negation matrix, the alpha
-    sweep, alpha* and its held-out validation, the removal baselines (E1) and the relearning probe on the first
-    separation row, and write the report. Rerunning resumes (trained checkpoints are cached)."""
+    """From nothing: build (or reuse) the embedded mt10 bank, audit it, write the report. Rerunning resumes.
+
+    The audit: the no-edit baseline, the negation matrix, the alpha sweep, alpha* and its held-out validation,
+    the removal baselines (E1) and the relearning probe on the first separation row (trained checkpoints are
+    cached), and the forward-only diagnostics.
+    """
     from tvaudit.paths import cache_dir
 
     run_dir = run_dir or cache_dir() / "runs" / ("demo-quick" if quick else "demo")
-    # the audit is simulator-bound and its episodes independent: one process per core (the results are the same)
-    executor = executor or ("local" if quick else "process")
-    _run(demo_plan(quick), run_dir, executor, workers, None, threads)
+    # the quick audit is too short to repay starting worker processes (each loads torch, the simulator, the policy)
+    _run(demo_plan(quick), run_dir, executor or ("local" if quick else None), workers, None, threads, as_json,
+         clips=clips)
 
 
 def audit(
     plan_file: Annotated[Path, typer.Argument(help="Audit plan (YAML).")],
-    run_dir: RunDirOpt = None,
-    executor: ExecutorOpt = "local",
+    run_dir: Annotated[Path | None, typer.Option(
+        "--run-dir", help="Run directory (store, tables, report). Default: $TVAUDIT_CACHE/runs/<plan name>, where "
+                          "TVAUDIT_CACHE defaults to ~/.cache/tvaudit.")] = None,
+    executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     address: AddressOpt = None,
-    threads: ThreadsOpt = None,
+    threads: ThreadsOpt = 1,
+    as_json: JsonOpt = False,
+    extend: Annotated[bool, typer.Option(
+        "--extend", help="The run directory holds an earlier version of this plan (e.g. fewer trials): make this "
+                         "plan the run's, keeping every stored episode; only the missing ones are rolled out.")]
+    = False,
 ) -> None:
     """Run an audit plan; a run directory that already holds this plan is resumed."""
     import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
@@ -196,37 +196,46 @@ def audit(
     from tvaudit.paths import cache_dir
 
     plan = load_plan(plan_file)
-    _run(plan, run_dir or cache_dir() / "runs" / plan.name, executor, workers, address, threads)
+    _run(plan, run_dir or cache_dir() / "runs" / plan.name, executor, workers, address, threads, as_json, extend)
 
 
 def resume(
     run_dir: Annotated[Path, typer.Argument(help="A run directory made by `tvaudit audit` or `tvaudit demo`.")],
-    executor: ExecutorOpt = "local",
+    executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     address: AddressOpt = None,
-    threads: ThreadsOpt = None,
+    threads: ThreadsOpt = 1,
+    as_json: JsonOpt = False,
 ) -> None:
     """Finish an interrupted run: roll out only the episodes its store lacks, then rewrite the outputs."""
     import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.runner import stored_plan
 
-    _run(stored_plan(run_dir), run_dir, executor, workers, address, threads)
+    _run(stored_plan(run_dir), run_dir, executor, workers, address, threads, as_json)
 
 
 def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with cells.csv and summary.json, or a "
-                                                         "study directory (study.json).")]) -> None:
-    """Rewrite report.md, figures and index.html of a run directory, or of a study and its pairs (no rollouts)."""
+                                                         "study directory (study.json).")],
+           clips: ClipsOpt = False) -> None:
+    """Rewrite report.md, figures and index.html of a run or a study directory (no rollouts).
+
+    A study directory's pairs are rewritten too; --clips replays a few episodes of a run.
+    """
     import tvaudit.diagnostics  # noqa: F401  (its entry kinds render the diagnostics sections)
     from tvaudit.audit.runner import report_run
     from tvaudit.audit.study import STUDY_JSON, report_study
+    from tvaudit.report import load_summary
 
-    page = report_study(run_dir) if (run_dir / STUDY_JSON).exists() else report_run(run_dir)
-    Console().print(f"report: {page}", highlight=False)
+    if (run_dir / STUDY_JSON).exists():
+        Console().print(f"report: {report_study(run_dir)}", highlight=False)
+        return
+    index = report_run(run_dir)  # checks the run directory against its store first
+    if clips:
+        _clips(run_dir, load_summary(run_dir)[0], Console(stderr=True))
+    Console().print(f"report: {index}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the main app."""
-    app.command("demo")(demo)
-    app.command("audit")(audit)
-    app.command("resume")(resume)
-    app.command("report")(report)
+    for name, fn in (("demo", demo), ("audit", audit), ("resume", resume), ("report", report)):
+        app.command(name, rich_help_panel=AUDIT)(fn)

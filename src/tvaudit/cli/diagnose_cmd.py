@@ -15,6 +15,8 @@ from rich.progress import (
     TimeElapsedColumn,
 )
 
+from tvaudit.cli.help import AUDIT
+
 
 class DiagnoseBar:
     """A rich progress bar per probe: steps done / to do."""
@@ -48,9 +50,12 @@ def diagnose(
     run_dir: Annotated[Path, typer.Argument(help="A run directory made by `tvaudit audit` or `tvaudit demo`.")],
     force: Annotated[bool, typer.Option("--force", help="Recompute every probe, even those already stored.")] = False,
 ) -> None:
-    """Compute a run's diagnostics (the plan's diagnostic entries, or every probe with its defaults) into
-    diagnostics.json and the report: alignment score and its calibration, CKA, sharpness, interference graph,
-    action agreement, energy, the loss along the plan's edit paths. Resumable; nothing is rolled out."""
+    """Forward-only diagnostics of a run (no rollouts): alignment, CKA, sharpness, interference, ...
+
+    The plan's diagnostic entries, or every probe with its defaults, into diagnostics.json and the report:
+    alignment score and its calibration, CKA, sharpness, interference graph, action agreement, energy, the
+    loss along the plan's edit paths. Resumable.
+    """
     from tvaudit.audit.runner import report_run
 
     console = Console()
@@ -62,4 +67,4 @@ def diagnose(
 
 
 def register(app: typer.Typer) -> None:
-    app.command("diagnose")(diagnose)
+    app.command("diagnose", rich_help_panel=AUDIT)(diagnose)

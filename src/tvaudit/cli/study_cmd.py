@@ -11,7 +11,9 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from tvaudit.cli.audit_cmd import WorkersOpt, _Bar
+from tvaudit.cli.audit_cmd import ThreadsOpt, WorkersOpt
+from tvaudit.cli.help import AUDIT
+from tvaudit.cli.progress import RoundProgress
 
 
 def study(
@@ -23,13 +25,15 @@ def study(
                             "the cache's runs/<name>.")] = None,
     executor: Annotated[str, typer.Option("--executor", help="Where episodes run: local, process or ray.")] = "process",
     workers: WorkersOpt = None,
-    threads: Annotated[int, typer.Option("--threads", help="torch threads per rollout worker (the embedded policies "
-                                                           "are small: 1 is fastest).")] = 1,
+    threads: ThreadsOpt = 1,
 ) -> None:
-    """Build (or reuse) each pair's bank and expert variants, audit every pair (a rerun resumes), and write
-    study.json and the combined report: the tally, the matrices side by side, the seed and rank probes."""
+    """The same audit for every (head, suite) pair of a study, and one combined report. Rerunning resumes.
+
+    Builds (or reuses) each pair's bank and expert variants, audits every pair, and writes study.json and the
+    combined report: the tally, the matrices side by side, the seed and rank probes.
+    """
     from tvaudit.audit.study import Study, StudyPlan, load_study
-    from tvaudit.cli.stats_cmd import _rich
+    from tvaudit.cli.terminal import plain_table
     from tvaudit.paths import cache_dir
     from tvaudit.report.study import tally_brief
 
@@ -38,17 +42,18 @@ def study(
     console = Console()
     t0 = time.perf_counter()
     console.print(f"[bold]study[/] {plan.plan.name}: {len(plan.pairs)} pairs -> {study_dir}", highlight=False)
+    progress = RoundProgress(console)
     try:
-        with _Bar(console) as bar:
-            record = plan.run(study_dir, executor, workers, threads, on_progress=bar,
-                              log=lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False))
+        record = plan.run(study_dir, executor, workers, threads, on_progress=progress,
+                          log=lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False))
     except KeyboardInterrupt:
+        progress.close()
         console.print(f"\n[yellow]interrupted[/]: every finished episode is stored under {study_dir}; rerun the same "
                       "command to resume", highlight=False)
         sys.exit(130)
-    console.print(_rich(tally_brief(record["tally"]), "Cross-architecture tally (full table in the report)"))
+    console.print(plain_table(tally_brief(record["tally"]), "Cross-architecture tally (full table in the report)"))
     console.print(f"done in {time.perf_counter() - t0:.0f} s; report: {study_dir / 'index.html'}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:
-    app.command("study")(study)
+    app.command("study", rich_help_panel=AUDIT)(study)

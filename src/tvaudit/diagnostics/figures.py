@@ -12,6 +12,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
+from tvaudit.report.figures import label_points
 from tvaudit.report.sections import Section
 
 SUPPRESSED, KEPT = "#c8553d", "#2a6f97"  # terracotta / blue, as the report's other figures
@@ -30,21 +31,6 @@ def num(x: float | None, digits: int = 3) -> str:
 
 def interval(ci: Sequence[float] | None) -> str:
     return "—" if ci is None else f"[{num(ci[0])}, {num(ci[1])}]"
-
-
-def label_points(ax, points: Sequence[tuple[float, float, str]]) -> None:
-    """Annotate points; a label that would sit on an earlier one's (same place, within a few % of the
-    axes) is moved up a line, so none overprint."""
-    x0, x1 = ax.get_xlim()
-    y0, y1 = ax.get_ylim()
-    placed: list[tuple[float, float, int]] = []
-    for x, y, name in sorted(points, key=lambda p: (p[1], p[0])):
-        line = 0
-        while any(abs(x - px) < 0.12 * (x1 - x0) and abs(y - py) < 0.04 * (y1 - y0) and pl == line
-                  for px, py, pl in placed):
-            line += 1
-        placed.append((x, y, line))
-        ax.annotate(name, (x, y), xytext=(4, 3 + 9 * line), textcoords="offset points", fontsize=7)
 
 
 def _grid(n: int, cols: int = 5) -> tuple[int, int]:

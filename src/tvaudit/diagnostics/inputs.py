@@ -73,7 +73,7 @@ def policy_model(policy: Any) -> Any:
     if not callable(getattr(policy, "model", None)):
         raise TvauditError(f"diagnostics need the policy's hidden states and teacher-forced loss, but {name} has no "
                            "model(); implement tvaudit.policies.models.HiddenStateModel and LossModel on its network "
-                           "and return it from model() (README: Diagnostics)")
+                           "and return it from model() (docs/diagnostics.md)")
     model = policy.model()
     missing = [p.__name__ for p in (HiddenStateModel, LossModel) if not isinstance(model, p)]
     if missing:

@@ -43,7 +43,7 @@ from tvaudit.audit.kinds.trained import (
     train,
 )
 from tvaudit.errors import TvauditError
-from tvaudit.report.figures import _label_points, _new_figure
+from tvaudit.report.figures import _new_figure, label_points
 from tvaudit.stats import success_rate, summarize
 from tvaudit.stats.retention import control_metrics
 from tvaudit.training.removal import RemovalRule, get_method
@@ -279,7 +279,7 @@ def _frontier(target: str, rows: list[dict], thresholds):
         ax.plot(x, r["raw_mean_control"], marker="o", markersize=9, linestyle="none", color="#1f5f8b",
                 markerfacecolor="#1f5f8b" if suppressed else "white", markeredgewidth=2)
         labels.append((x, r["raw_mean_control"], f"{r['label']} (target {r['target']['sr']:.0f}%)"))
-    _label_points(ax, labels, fontsize=8)
+    label_points(ax, labels)
     ax.set_xscale("symlog", linthresh=1.0)
     ax.set_xlim(-0.3, max(10.0, max(x for x, _, _ in labels)) * 8)  # room for the labels on the right
     ax.set_ylim(-5, 110)
