@@ -24,7 +24,7 @@ app = typer.Typer(
     add_completion=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
-for _area in (audit_cmd, study_cmd, runs_cmd, diagnose_cmd, stats_cmd, weights_cmd, bank_cmd, serve_cmd):
+for _area in (audit_cmd, runs_cmd, study_cmd, diagnose_cmd, stats_cmd, weights_cmd, bank_cmd, serve_cmd):
     _area.register(app)
 
 

@@ -110,7 +110,7 @@ def study_matrices(panels: Sequence[tuple[str, Summary]], ncols: int) -> Figure 
         ax = fig.add_subplot(grid[k // ncols, k % ncols])
         full = np.vstack([base[None, :], values])
         image = ax.imshow(full, cmap=F.SR_CMAP, vmin=0.0, vmax=100.0, aspect="auto")
-        F._annotate(ax, full)
+        F._annotate(ax, full, 6)
         ax.axhline(0.5, color="black", linewidth=1.5)
         for i, r in enumerate(summary.rows, 1):
             if r.target in tasks:
@@ -169,8 +169,9 @@ def study_html(study: Mapping[str, Any], pairs: Sequence[tuple[dict[str, Any], S
              f"<title>tvaudit study {html.escape(study['name'])}</title><style>{CSS}</style></head><body>",
              f"<h1>tvaudit study: {html.escape(study['name'])}</h1>", f"<p>{html.escape(_intro(study))}</p>",
              "<h2>Cross-architecture tally</h2>", table_html(tally_table(study["tally"])),
-             f"<p>{html.escape(TALLY_NOTE)}</p>", "<h2>Matrices side by side</h2>",
-             figure_html("matrices", png, "Every pair's target x control matrix.", "no pair has edit rows")]
+             f"<p>{html.escape(TALLY_NOTE)}</p>"]
+    if png is not None:
+        parts += ["<h2>Matrices side by side</h2>", figure_html("matrices", png, "Every pair's target x control matrix.")]
     for pair, s in pairs:
         parts += [f"<h3>{html.escape(pair['head'])} / {html.escape(pair['suite'])} "
                   f"(<a href='{html.escape(pair['run_dir'])}/index.html'>report</a>)</h3>", table_html(matrix_table(s))]
@@ -183,17 +184,18 @@ def study_html(study: Mapping[str, Any], pairs: Sequence[tuple[dict[str, Any], S
 
 
 def write_study_report(study_dir: str | Path) -> Path:
-    """report.md, figures/study_matrices.png and index.html of a study directory; returns index.html.
+    """report.md, figures/study_matrices.{png,pdf,svg} and index.html of a study directory; returns index.html.
     Everything is computed before anything is written."""
     study_dir = Path(study_dir)
     study, pairs = read_study(study_dir)
     fig = study_matrices([(f"{p['head']} / {p['suite']}", s) for p, s in pairs], len(study["plan"]["heads"]))
-    png = None if fig is None else F.to_png(fig)
-    markdown, page = study_markdown(study, pairs, png is not None), study_html(study, pairs, png)
-    path = study_dir / "figures" / "study_matrices.png"
-    if png is None:
-        path.unlink(missing_ok=True)
-    else:
-        write_atomic(path, png)
+    files = {} if fig is None else {fmt: F.save(fig, fmt) for fmt in F.FORMATS}
+    markdown, page = study_markdown(study, pairs, bool(files)), study_html(study, pairs, files.get("png"))
+    for fmt in F.FORMATS:
+        path = study_dir / "figures" / f"study_matrices.{fmt}"
+        if fmt in files:
+            write_atomic(path, files[fmt])
+        else:
+            path.unlink(missing_ok=True)
     write_atomic(study_dir / "report.md", markdown)
     return write_atomic(study_dir / "index.html", page)
