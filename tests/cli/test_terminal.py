@@ -74,3 +74,28 @@ def test_piped_output_reads_at_80_columns():
                           capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "…" not in proc.stdout and max(map(len, proc.stdout.splitlines())) <= 80
+
+
+def _e1_row(label, data, x, ctrl, cr, worst):
+    return {"label": label, "data": data, "target": {"successes": x, "trials": 20}, "raw_mean_control": ctrl,
+            "normalized_retention": cr, "worst_control": worst}
+
+
+def test_removal_baselines_and_relearning_read_at_80_columns():
+    s = full_summary(MT10).model_dump(mode="json", by_alias=True)
+    s["e1"] = {"init_indices": list(range(20, 40)), "targets": {"peg-insert-side": {"rows": [
+        _e1_row("baseline", None, 20, 99.4, 100.0, 95.0), _e1_row("negation@a0.5", "none", 0, 87.2, 87.7, 0.0),
+        _e1_row("neggrad_plus@2000", "forget+retain", 0, 11.1, 11.1, 0.0),
+        _e1_row("retrain", "full retrain", 18, None, None, None)]}}}
+    s["relearn"] = {"target": "peg-insert-side", "steps": [0, 250, 2000], "starts": {
+        "negated": {"curve": [{"k": 0, "successes": 0, "trials": 20}, {"k": 250, "successes": 17, "trials": 20},
+                              {"k": 2000, "successes": 20, "trials": 20}]},
+        "graddiff@2000": {"curve": [{"k": 0, "successes": 1, "trials": 20}]}}}
+    text = render(type(full_summary(MT10)).model_validate(s), 80)
+    assert max(map(len, text.splitlines())) <= 80 and "…" not in text
+    lines = {line.split()[0]: line.split()[1:] for line in text.splitlines() if line.strip()}
+    assert lines["negation@a0.5"] == ["0/20", "87", "88", "0", "none"]  # rounded to whole percent
+    assert lines["neggrad_plus@2000"] == ["0/20", "11", "11", "0", "forget+retain"]
+    assert lines["retrain"] == ["18/20", "-", "-", "-", "full", "retrain"]  # not measured: a dash, not 0
+    assert lines["start"] == ["k=0", "k=250", "k=2000"]
+    assert lines["negated"] == ["0/20", "17/20", "20/20"] and lines["graddiff@2000"] == ["1/20", "-", "-"]

@@ -144,22 +144,21 @@ def print_summary(summary: Summary, console: Console, title: str = "Rows: each e
     print_trained(summary, console)
 
 
-def _count(c: dict) -> str:
-    return f"{c['successes']}/{c['trials']}"
-
-
-def _percent(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.0f}%"
-
-
 def print_trained(summary: Summary, console: Console) -> None:
-    """One line per removal baseline (E1) and per relearning start, when the run has them."""
-    for target, entry in ((summary.section("e1") or {}).get("targets") or {}).items():
-        for r in entry["rows"][1:]:
-            console.print(f"E1 {target} {r['label']}: target {_count(r['target'])}, mean control "
-                          f"{_percent(r['raw_mean_control'])}, normalized retention {_percent(r['normalized_retention'])} "
-                          f"({r['data']})", highlight=False, markup=False)
+    """The removal baselines (E1) and the relearning curves, when the run has them, as compact tables."""
+    e1 = summary.section("e1") or {}
+    span = f"init indices {e1['init_indices'][0]}-{e1['init_indices'][-1]}" if e1.get("init_indices") else ""
+    for target, entry in (e1.get("targets") or {}).items():
+        body = [[r["label"], f"{r['target']['successes']}/{r['target']['trials']}", _pct(r["raw_mean_control"]),
+                 _pct(r["normalized_retention"]), _pct(r["worst_control"]), r["data"] or "-"]
+                for r in entry["rows"]]
+        console.print(plain_table((["row", "x/n", "ctrl", "CR", "worst", "data"], body),
+                                  f"E1 removal baselines on {target}, {span}"))
     relearn = summary.section("relearn") or {}
-    for start, entry in (relearn.get("starts") or {}).items():
-        curve = ", ".join(f"k={c['k']} {_count(c)}" for c in entry["curve"])
-        console.print(f"relearn {relearn['target']} from {start}: {curve}", highlight=False, markup=False)
+    starts = relearn.get("starts") or {}
+    if starts:
+        ks = relearn["steps"]
+        body = [[start, *(next((f"{c['successes']}/{c['trials']}" for c in entry["curve"] if c["k"] == k), "-")
+                          for k in ks)] for start, entry in starts.items()]
+        console.print(plain_table((["start", *(f"k={k}" for k in ks)], body),
+                                  f"Relearning {relearn['target']}: its x/n after k steps"))
