@@ -67,6 +67,8 @@ def default_executor(plan) -> str:
 
 
 class _ConsoleLog(logging.Handler):
+    """What tvaudit.training logs (each checkpoint run as it trains), as dim lines on the console."""
+
     def __init__(self, console: Console):
         super().__init__()
         self.console = console
