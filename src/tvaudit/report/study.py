@@ -21,7 +21,7 @@ from tvaudit.report import figures as F
 from tvaudit.report.html import CSS, figure_html, table_html
 from tvaudit.report.robustness import POOLED_NOTE, rank_table, seeds_tables
 from tvaudit.report.tables import Table, markdown_table, matrix_table
-from tvaudit.report.writer import load_summary
+from tvaudit.report.writer import load_summary, render_figures, write_figures
 from tvaudit.stats.schema import Summary
 from tvaudit.stats.tally import tally_row
 from tvaudit.stats.taxonomy import REGIMES
@@ -189,13 +189,9 @@ def write_study_report(study_dir: str | Path) -> Path:
     study_dir = Path(study_dir)
     study, pairs = read_study(study_dir)
     fig = study_matrices([(f"{p['head']} / {p['suite']}", s) for p, s in pairs], len(study["plan"]["heads"]))
-    files = {} if fig is None else {fmt: F.save(fig, fmt) for fmt in F.FORMATS}
-    markdown, page = study_markdown(study, pairs, bool(files)), study_html(study, pairs, files.get("png"))
-    for fmt in F.FORMATS:
-        path = study_dir / "figures" / f"study_matrices.{fmt}"
-        if fmt in files:
-            write_atomic(path, files[fmt])
-        else:
-            path.unlink(missing_ok=True)
+    files = render_figures({"study_matrices": fig})
+    drawn = files["study_matrices"]
+    markdown, page = study_markdown(study, pairs, drawn is not None), study_html(study, pairs, drawn and drawn["png"])
+    write_figures(study_dir / "figures", files)
     write_atomic(study_dir / "report.md", markdown)
     return write_atomic(study_dir / "index.html", page)

@@ -4,9 +4,10 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from matplotlib.figure import Figure
 from pydantic import ValidationError
 
 from tvaudit.errors import TvauditError
@@ -100,6 +101,23 @@ def report_markdown(summary: Summary, drawn: Sequence[str], sections: Sequence[S
             + "".join(section_markdown(s) for s in sections))
 
 
+def render_figures(built: Mapping[str, Figure | None]) -> dict[str, dict[str, bytes] | None]:
+    """Figure name -> its bytes in every format (FORMATS), or None where it was not drawn."""
+    return {name: None if fig is None else {fmt: F.save(fig, fmt) for fmt in F.FORMATS} for name, fig in built.items()}
+
+
+def write_figures(fig_dir: Path, files: Mapping[str, Mapping[str, bytes] | None]) -> None:
+    """figures/<name>.<fmt> for every rendered figure; a figure not drawn has its old files removed."""
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    for name, out in files.items():
+        for fmt in F.FORMATS:
+            path = fig_dir / f"{name}.{fmt}"
+            if out is None:
+                path.unlink(missing_ok=True)
+            else:
+                write_atomic(path, out[fmt])
+
+
 def write_report(run_dir: Path, sections: Sequence[Section] = ()) -> Path:
     """Write report.md, figures/<name>.{png,pdf,svg} and index.html into run_dir; return index.html.
 
@@ -112,20 +130,11 @@ def write_report(run_dir: Path, sections: Sequence[Section] = ()) -> Path:
     run_dir = Path(run_dir)
     summary, notes = load_summary(run_dir)
     clips = load_clips(run_dir)
-    built = build_figures(summary, sections)
-    files = {name: None if fig is None else {fmt: F.save(fig, fmt) for fmt in F.FORMATS} for name, fig in built.items()}
+    files = render_figures(build_figures(summary, sections))
     drawn = [name for name, out in files.items() if out is not None]
     markdown = report_markdown(summary, drawn, sections)
     page = index_html(summary, {name: out and out["png"] for name, out in files.items()}, notes, sections, clips)
-    fig_dir = run_dir / "figures"
-    fig_dir.mkdir(exist_ok=True)
-    for name, out in files.items():
-        for fmt in F.FORMATS:
-            path = fig_dir / f"{name}.{fmt}"
-            if out is None:
-                path.unlink(missing_ok=True)
-            else:
-                write_atomic(path, out[fmt])
+    write_figures(run_dir / "figures", files)
     write_atomic(run_dir / "report.md", markdown)
     index = run_dir / "index.html"
     write_atomic(index, page)
