@@ -90,10 +90,14 @@ def label_room(rows: Sequence[RowSummary], width: int, extra: dict[str, list[str
     """Characters left for the row label when `rows` are rendered `width` columns wide."""
     table = rows_table(rows, "", {row_name(r, rows): "" for r in rows}, extra)  # its label column: "row", 3 wide
     return width - Console(width=10**4).measure(table).maximum + len("row")
+def _table(title: str) -> Table:
+    return Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, show_edge=False)
+
+
 def rows_table(rows: Sequence[RowSummary], title: str, labels: dict[str, str],
                extra: dict[str, list[str]] | None = None) -> Table:
     header, body, widths = _body(rows, extra or {})
-    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, show_edge=False)
+    table = _table(title)
     table.add_column("row", no_wrap=True)
     for h, w in zip(header, widths, strict=True):
         table.add_column(h, justify="left" if h == "regime" else "right", no_wrap=True, min_width=w)
@@ -107,7 +111,7 @@ def rows_table(rows: Sequence[RowSummary], title: str, labels: dict[str, str],
 def plain_table(table: tuple[list[str], list[list[str]]], title: str) -> Table:
     """A (header, body) table of the report's tables module, in the summary's style: first column left."""
     header, body = table
-    out = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, show_edge=False)
+    out = _table(title)
     for j, h in enumerate(header):
         out.add_column(h, justify="left" if j == 0 else "right", no_wrap=True)
     for line in body:
