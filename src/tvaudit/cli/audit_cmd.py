@@ -10,6 +10,7 @@ import json
 import logging
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -66,15 +67,20 @@ def default_executor(plan) -> str:
     return "local" if plan.runtime is not None else "process"
 
 
+def dim_log(console: Console) -> Callable[[str], None]:
+    """A log callback that prints each message as one dim line (markup in the message is not interpreted)."""
+    return lambda message: console.print(f"[dim]{escape(message)}[/]", highlight=False)
+
+
 class _ConsoleLog(logging.Handler):
     """What tvaudit.training logs (each checkpoint run as it trains), as dim lines on the console."""
 
     def __init__(self, console: Console):
         super().__init__()
-        self.console = console
+        self.log = dim_log(console)
 
     def emit(self, record: logging.LogRecord) -> None:
-        self.console.print(f"[dim]{escape(record.getMessage())}[/]", highlight=False)
+        self.log(record.getMessage())
 
 
 def _clips(run_dir: Path, summary, err: Console) -> None:
@@ -82,7 +88,7 @@ def _clips(run_dir: Path, summary, err: Console) -> None:
     from tvaudit.audit.clips import render_clips
     from tvaudit.audit.runner import report_run
 
-    replays = render_clips(run_dir, summary, log=lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False))
+    replays = render_clips(run_dir, summary, log=dim_log(err))
     report_run(run_dir)
     if not all(r.matches for r in replays):
         err.print("[bold yellow]a replayed clip did not end as its stored episode[/] (its caption says so)",
@@ -101,7 +107,7 @@ def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address
     err, out = Console(stderr=True, soft_wrap=True), Console()
     t0 = time.perf_counter()
     executor = executor or default_executor(plan)
-    log = lambda m: err.print(f"[dim]{escape(m)}[/]", highlight=False)  # noqa: E731
+    log = dim_log(err)
     check_executor(executor, workers)
     err.print(f"[bold]audit[/] {escape(plan.name)} -> {escape(str(run_dir))} ({executor} executor)", highlight=False)
     err.print("preparing: the bank (built on first use), the policy, the plan's checks", highlight=False)

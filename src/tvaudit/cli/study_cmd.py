@@ -9,9 +9,8 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
-from rich.markup import escape
 
-from tvaudit.cli.audit_cmd import ThreadsOpt, WorkersOpt
+from tvaudit.cli.audit_cmd import ThreadsOpt, WorkersOpt, dim_log
 from tvaudit.cli.help import AUDIT
 from tvaudit.cli.progress import RoundProgress
 
@@ -45,7 +44,7 @@ def study(
     progress = RoundProgress(console)
     try:
         record = plan.run(study_dir, executor, workers, threads, on_progress=progress,
-                          log=lambda m: console.print(f"[dim]{escape(m)}[/]", highlight=False))
+                          log=dim_log(console))
     except KeyboardInterrupt:
         progress.close()
         console.print(f"\n[yellow]interrupted[/]: every finished episode is stored under {study_dir}; rerun the same "
