@@ -8,21 +8,14 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
-from tvaudit.report.figures import label_points
+from tvaudit.report.figures import label_points, new_figure
 from tvaudit.report.sections import Section
 
 SUPPRESSED, KEPT = "#c8553d", "#2a6f97"  # terracotta / blue, as the report's other figures
 VARIANT_COLORS = {"absolute": "#6c757d", "adaptive": "#2a6f97", "filter": "#c8553d"}
-
-
-def new_figure(width: float, height: float) -> Figure:
-    fig = Figure(figsize=(width, height), dpi=110, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
 
 
 def num(x: float | None, digits: int = 3) -> str:

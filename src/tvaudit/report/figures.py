@@ -43,7 +43,7 @@ def regime_style(name: str | None) -> dict[str, Any] | None:
     return None if r is None else {"marker": r.marker, "color": r.color}
 
 
-def _new_figure(width: float, height: float, layout: str | None = "constrained") -> Figure:
+def new_figure(width: float, height: float, layout: str | None = "constrained") -> Figure:
     fig = Figure(figsize=(width, height), dpi=100, layout=layout)
     FigureCanvasAgg(fig)
     return fig
@@ -101,7 +101,7 @@ def matrix_heatmap(summary: Summary) -> Figure | None:
         return None
     rows = summary.rows
     cell = 0.34 if len(tasks) > 6 else 0.42
-    fig = _new_figure(2.3 + cell * len(tasks) + 0.9, 1.9 + cell * (len(edits) + 1))
+    fig = new_figure(2.3 + cell * len(tasks) + 0.9, 1.9 + cell * (len(edits) + 1))
     grid = fig.add_gridspec(2, 3, height_ratios=[1, len(edits)], width_ratios=[len(tasks), 0.6, 0.25])
     ax_base = fig.add_subplot(grid[0, 0])
     ax = fig.add_subplot(grid[1, 0], sharex=ax_base)
@@ -149,7 +149,7 @@ def target_control_scatter(summary: Summary) -> Figure | None:
     if not rows:
         return None
     t = summary.thresholds
-    fig = _new_figure(COLUMN_IN, 3.3)
+    fig = new_figure(COLUMN_IN, 3.3)
     ax = fig.add_subplot()
     lo, hi = -5, 105
     regions = (("separation", (lo, t.suppressed), (t.separation, hi)),
@@ -196,7 +196,7 @@ def _sweep_points(sweep: Sweep, target: str) -> list[SweepPointSummary]:
 def _panel_grid(n: int, ncols: int, width: float, panel_h: float):
     ncols = min(ncols, n)
     nrows = math.ceil(n / ncols)
-    fig = _new_figure(width, panel_h * nrows + 0.9)
+    fig = new_figure(width, panel_h * nrows + 0.9)
     axes = fig.subplots(nrows, ncols, squeeze=False, sharex=True, sharey=True)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
@@ -244,7 +244,7 @@ def heldout_chart(summary: Summary) -> Figure | None:
         return None
     alpha_star = summary.alpha_star
     base = summary.heldout_baseline or {}
-    fig = _new_figure(COLUMN_IN + 0.6, 0.8 + 0.32 * len(rows))
+    fig = new_figure(COLUMN_IN + 0.6, 0.8 + 0.32 * len(rows))
     ax = fig.add_subplot()
     y = np.arange(len(rows))[::-1]
     for yi, r in zip(y, rows, strict=True):

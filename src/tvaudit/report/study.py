@@ -104,7 +104,7 @@ def study_matrices(panels: Sequence[tuple[str, Summary]], ncols: int) -> Figure 
     data = [F.heatmap_data(s) for _, s in panels]
     heights = [max(len(d[0]) + 1 for d in data[r * ncols:(r + 1) * ncols]) for r in range(nrows)]
     width = max(len(d[1]) for d in data)
-    fig = F._new_figure(ncols * (2.6 + 0.42 * width), sum(1.2 + 0.3 * h for h in heights), layout="constrained")
+    fig = F.new_figure(ncols * (2.6 + 0.42 * width), sum(1.2 + 0.3 * h for h in heights))
     grid = fig.add_gridspec(nrows, ncols, height_ratios=heights)
     for k, ((title, summary), (edits, tasks, values, base)) in enumerate(zip(panels, data, strict=True)):
         ax = fig.add_subplot(grid[k // ncols, k % ncols])

@@ -41,7 +41,7 @@ from tvaudit.audit.kinds.trained import (
 from tvaudit.bank.removal import Job
 from tvaudit.errors import closest
 from tvaudit.provenance import canonical_json
-from tvaudit.report.figures import _new_figure
+from tvaudit.report.figures import new_figure
 from tvaudit.stats import summarize
 from tvaudit.training.removal import RemovalRule, TrainRule, get_method, method_names
 
@@ -283,7 +283,7 @@ def _controls_table(section: dict):
 
 
 def _recovery(section: dict):
-    fig = _new_figure(6.2, 4.2, layout="constrained")
+    fig = new_figure(6.2, 4.2)
     ax = fig.add_subplot()
     for n, s in section["starts"].items():
         pts = [c for c in s["curve"] if c["trials"]]

@@ -43,7 +43,7 @@ from tvaudit.audit.kinds.trained import (
     train,
 )
 from tvaudit.errors import TvauditError
-from tvaudit.report.figures import _new_figure, label_points
+from tvaudit.report.figures import label_points, new_figure
 from tvaudit.stats import success_rate, summarize
 from tvaudit.stats.retention import control_metrics
 from tvaudit.training.removal import RemovalRule, get_method
@@ -253,10 +253,6 @@ def _panel_b(rows: list[dict]):
     return header, body
 
 
-def _figure(width: float, height: float):
-    return _new_figure(width, height, layout="constrained")
-
-
 def _frontier(target: str, rows: list[dict], thresholds):
     """Removal-time CPU seconds vs raw mean control SR, each method at its largest budget (the dose curves
     show the others); filled where the target is suppressed."""
@@ -267,7 +263,7 @@ def _frontier(target: str, rows: list[dict], thresholds):
     points = list(last.values())
     if not points:
         return None
-    fig = _figure(6.4, 4.4)
+    fig = new_figure(6.4, 4.4)
     ax = fig.add_subplot()
     base = next(r for r in rows if r["method"] == "no-edit")
     if base["raw_mean_control"] is not None:
@@ -299,7 +295,7 @@ def _dose(target: str, rows: list[dict]):
             by_method.setdefault(r["method"], []).append(r)
     if not by_method:
         return None
-    fig = _figure(6.4, 4.2)
+    fig = new_figure(6.4, 4.2)
     ax = fig.add_subplot()
     colors = dict(zip(by_method, ("#c8553d", "#2a9d8f", "#6a4c93", "#e9c46a", "#264653")))
     for m, rs in by_method.items():
