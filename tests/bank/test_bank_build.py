@@ -90,8 +90,7 @@ def test_second_build_is_a_no_op_and_damage_is_rebuilt(tiny, cache, monkeypatch)
     assert again.root == tiny.root and again.manifest == tiny.manifest
     assert load_bank(config=BankConfig.tiny()).root == tiny.root
     assert open_bank(tiny.root).config == BankConfig.tiny()
-    # a damaged file: load refuses, build rebuilds (deterministically: same tensors again)
-    goal_before = {k: v.clone() for k, v in load_file(str(tiny.goal)).items()}  # load_file may map the file
+    # a damaged file: load refuses, build rebuilds (deterministically: the same bytes again)
     raw = bytearray(tiny.goal.read_bytes())
     raw[-4:] = b"\x00\x00\xc0\x7f"
     tiny.goal.write_bytes(bytes(raw))
@@ -100,16 +99,7 @@ def test_second_build_is_a_no_op_and_damage_is_rebuilt(tiny, cache, monkeypatch)
     monkeypatch.undo()
     monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
     rebuilt = build_bank(config=BankConfig.tiny())
-    goal_after = load_file(str(rebuilt.goal))
-    for k in goal_before:
-        assert torch.equal(goal_before[k], goal_after[k]), k  # CPU training is deterministic for a seed
-
-
-def _metadata(path):
-    from safetensors import safe_open
-
-    with safe_open(str(path), "pt") as f:
-        return f.metadata()
+    assert rebuilt.manifest["files"] == tiny.manifest["files"]  # CPU training is deterministic for a seed
 
 
 @pytest.mark.slow
@@ -117,14 +107,7 @@ def test_same_bank_for_any_number_of_workers(tiny, tmp_path, monkeypatch):
     monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path))
     inline = build_bank(config=BankConfig.tiny(), workers=1)
     assert inline.root.name == tiny.root.name and inline.root != tiny.root
-    assert inline.manifest["files"].keys() == tiny.manifest["files"].keys()
-    for name in inline.manifest["files"]:
-        if name.endswith(".safetensors"):  # same tensors and metadata (the header's metadata order is not fixed)
-            a, b = load_file(str(inline.root / name)), load_file(str(tiny.root / name))
-            assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
-            assert _metadata(inline.root / name) == _metadata(tiny.root / name), name
-        else:
-            assert (inline.root / name).read_bytes() == (tiny.root / name).read_bytes(), name
+    assert inline.manifest["files"] == tiny.manifest["files"]  # every file byte for byte, checkpoints included
     assert inline.manifest["loss"] == tiny.manifest["loss"]
     assert inline.manifest["dagger_success"] == tiny.manifest["dagger_success"]
     with pytest.raises(TvauditError, match="workers must be >= 1"):

@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -103,6 +105,25 @@ def test_checkpoint_round_trip_and_live_weights(tmp_path, embeddings):
     assert not np.array_equal(before, policy.predict(obs, texts))
     w[key].copy_(saved)
     np.testing.assert_array_equal(before, policy.predict(obs, texts))
+
+
+def test_checkpoint_bytes_depend_only_on_weights_and_metadata(tmp_path):
+    # the safetensors library writes header metadata in a random order (its issue #584): two saves of the
+    # same weights gave different file hashes, hence other condition ids and cache keys for a rebuilt bank
+    net = init_net(PolicyConfig(head="l1", **TINY), seed=3)
+    meta = {f"key{i}": f"value {i}" for i in range(8)}
+    saved = [save_checkpoint(net, tmp_path / f"{i}.safetensors", dict(sorted(meta.items(), reverse=bool(i % 2))))
+             for i in range(4)]
+    assert len({p.read_bytes() for p in saved}) == 1
+    with safe_open(str(saved[0]), "pt") as f:
+        assert f.metadata() == {**meta, "tvaudit.policy_config": net.cfg.model_dump_json()}
+        for k, v in net.state_dict().items():
+            torch.testing.assert_close(f.get_tensor(k), v, rtol=0, atol=0)
+    header = saved[0].read_bytes()[8:8 + int.from_bytes(saved[0].read_bytes()[:8], "little")]
+    names = list(json.loads(header)["__metadata__"])
+    assert names == sorted(names)
+    other = init_net(PolicyConfig(head="l1", **TINY), seed=4)
+    assert save_checkpoint(other, tmp_path / "o.safetensors", meta).read_bytes() != saved[0].read_bytes()
 
 
 @pytest.mark.parametrize("head", ["l1", "discrete", "flow"])

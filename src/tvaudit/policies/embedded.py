@@ -29,13 +29,12 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 from safetensors import safe_open
-from safetensors.torch import save_file
 from torch import nn
 
 from tvaudit.errors import TvauditError
-from tvaudit.files import atomic_path
 from tvaudit.policies.base import EditablePolicy
 from tvaudit.policies.language import EMBED_DIM, InstructionEmbeddings
+from tvaudit.vectors.writer import write_tensors
 
 HEADS = ("l1", "discrete", "flow")
 # What the policy reads and writes (declared here, matched against the env backend at run time):
@@ -195,13 +194,11 @@ def init_net(cfg: PolicyConfig, seed: int) -> EmbeddedNet:
 
 
 def save_checkpoint(net: EmbeddedNet, path: str | Path, metadata: dict[str, str] | None = None) -> Path:
-    """The network's state dict as safetensors, with its PolicyConfig in the header metadata."""
-    path = Path(path)
+    """The network's state dict as safetensors, with its PolicyConfig in the header metadata; the same
+    weights and metadata give the same bytes (the bank's file hashes and condition ids depend on them)."""
     meta = {CONFIG_METADATA_KEY: net.cfg.model_dump_json(), **(metadata or {})}
-    tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
-    with atomic_path(path) as tmp:  # a unique temporary: bank parts save side by side
-        save_file(tensors, str(tmp), metadata=meta)
-    return path
+    # written to a unique temporary and renamed: bank parts save side by side
+    return write_tensors(path, {k: v.detach() for k, v in net.state_dict().items()}, meta, force=True)
 
 
 def infer_config(shapes: dict[str, tuple[int, ...]]) -> PolicyConfig | None:

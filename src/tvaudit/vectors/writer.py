@@ -57,7 +57,11 @@ class StreamingSafetensorsWriter:
 
     Use as a context manager: `write(key, tensor)` once per declared entry, in
     order; on a clean exit the file is fsynced and renamed into place, on an
-    exception the temp file is removed and OUT is untouched.
+    exception the temp file is removed and OUT is untouched. The header is
+    canonical (entries in declared order, metadata sorted by key), so the same
+    tensors and metadata always give the same bytes; the safetensors library's
+    own writer orders the metadata at random (safetensors issue #584), which
+    would give a rebuilt, bitwise-identical checkpoint another file hash.
     """
 
     def __init__(
@@ -73,7 +77,7 @@ class StreamingSafetensorsWriter:
         offset = 0
         header: dict[str, Any] = {}
         if metadata:
-            header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+            header["__metadata__"] = {str(k): str(v) for k, v in sorted(metadata.items())}
         for key, shape, dtype in entries:
             if dtype not in _DTYPE_CODES:
                 raise TvauditError(f"{self.out}: cannot store {key!r} with dtype {dtype} in safetensors")
@@ -135,6 +139,16 @@ class StreamingSafetensorsWriter:
             self._file.__exit__(TvauditError, error, None)  # removes the temporary
             raise error
         self._file.__exit__(exc_type, exc, tb)  # renamed into place on success, removed on an exception
+
+
+def write_tensors(out: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None,
+                  force: bool = False) -> Path:
+    """`tensors` (in their dict order) into OUT with a canonical header, atomically."""
+    entries = [(k, tuple(t.shape), t.dtype) for k, t in tensors.items()]
+    with StreamingSafetensorsWriter(out, entries, metadata=metadata, force=force) as w:
+        for k, t in tensors.items():
+            w.write(k, t)
+    return Path(out)
 
 
 def write_manifest(out: Path, manifest: dict[str, Any]) -> None:
