@@ -90,6 +90,8 @@ def label_room(rows: Sequence[RowSummary], width: int, extra: dict[str, list[str
     """Characters left for the row label when `rows` are rendered `width` columns wide."""
     table = rows_table(rows, "", {row_name(r, rows): "" for r in rows}, extra)  # its label column: "row", 3 wide
     return width - Console(width=10**4).measure(table).maximum + len("row")
+
+
 def _table(title: str) -> Table:
     return Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, show_edge=False)
 

@@ -8,16 +8,12 @@ from typing import Any
 
 from tvaudit.report import figures as F
 from tvaudit.report.sections import Section
-from tvaudit.report.tables import Table, ci, pct
+from tvaudit.report.tables import Table, ci, pct, xn
 from tvaudit.stats.schema import SweepPointSummary
 from tvaudit.stats.taxonomy import regime_label
 
 POOLED_NOTE = ("Control x/n pools the trials of every control skill, so its Wilson interval is descriptive (the "
                "controls are different skills); the raw mean control and CR are the matrix's statistics.")
-
-
-def _xn(c: Mapping[str, Any] | None) -> str:
-    return "—" if not c or not c["trials"] else f"{c['successes']}/{c['trials']}"
 
 
 def _sr_ci(c: Mapping[str, Any] | None) -> str:
@@ -28,10 +24,10 @@ def _row_cells(v: Mapping[str, Any]) -> list[str]:
     """Target and controls of one variant's row: x/n, SR [CI], pooled controls, raw mean, CR, worst, regime."""
     r = v["row"]
     if r is None:
-        return ["no trials", "—", _xn(v["controls_pooled"]), _sr_ci(v["controls_pooled"]), "—", "—", "—", "—"]
+        return ["no trials", "—", xn(v["controls_pooled"]), _sr_ci(v["controls_pooled"]), "—", "—", "—", "—"]
     worst = "—" if r["worst_control"] is None else f"{r['worst_control']:.1f} ({r['worst_control_task']})"
     return [f"{r['target_successes']}/{r['target_trials']}", f"{r['target_sr']:.1f} {ci(r['target_ci'])}",
-            _xn(v["controls_pooled"]), _sr_ci(v["controls_pooled"]), pct(r["raw_mean_control"]),
+            xn(v["controls_pooled"]), _sr_ci(v["controls_pooled"]), pct(r["raw_mean_control"]),
             pct(r["normalized_retention"]), worst, regime_label(r["regime"])]
 
 
@@ -59,10 +55,10 @@ def seeds_tables(target: Mapping[str, Any]) -> list[tuple[str, Table]]:
     body = [[str(v["replicate"]), v["vector"], *_row_cells(v), _suppressed(v, limit), _threshold(v)]
             for v in target["replicates"]]
     alphas = [f"{x:g}" for x in target["alphas"]]
-    sweep = [[str(v["replicate"]), *(_xn(p) + ("" if p["sr"] is None else f" ({p['sr']:.0f}%)")
+    sweep = [[str(v["replicate"]), *(xn(p) + ("" if p["sr"] is None else f" ({p['sr']:.0f}%)")
                                      for p in v["sweep"] if p["swept"])] for v in target["replicates"]]
     base = target["baseline"]
-    return [(f"{target['target']}: -tau^(s) at alpha {a:g} (baseline {_xn(base)}, {_sr_ci(base)} %)", (header, body)),
+    return [(f"{target['target']}: -tau^(s) at alpha {a:g} (baseline {xn(base)}, {_sr_ci(base)} %)", (header, body)),
             (f"{target['target']}: target x/n per seed along the alpha sweep", (["Seed", *alphas], sweep))]
 
 
@@ -72,7 +68,7 @@ def rank_table(target: Mapping[str, Any]) -> tuple[str, Table]:
              ", ".join(f"{c} {n:.3g}" for c, n in v["component_norms"].items()), *_row_cells(v)]
             for v in target["ranks"]]
     base = target["baseline"]
-    return (f"{target['target']}: -tau^(r) at alpha {target['alpha']:g} (baseline {_xn(base)}, {_sr_ci(base)} %)",
+    return (f"{target['target']}: -tau^(r) at alpha {target['alpha']:g} (baseline {xn(base)}, {_sr_ci(base)} %)",
             (header, body))
 
 

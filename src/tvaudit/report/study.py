@@ -20,7 +20,7 @@ from tvaudit.files import write_atomic
 from tvaudit.report import figures as F
 from tvaudit.report.html import CSS, figure_html, table_html
 from tvaudit.report.robustness import POOLED_NOTE, rank_table, seeds_tables
-from tvaudit.report.tables import Table, markdown_table, matrix_table
+from tvaudit.report.tables import Table, markdown_table, matrix_table, pct
 from tvaudit.report.writer import load_summary, render_figures, write_figures
 from tvaudit.stats.schema import Summary
 from tvaudit.stats.tally import tally_row
@@ -64,10 +64,6 @@ def read_study(study_dir: Path) -> tuple[dict[str, Any], list[tuple[dict[str, An
     return study, pairs
 
 
-def _pct(x: float | None) -> str:
-    return "—" if x is None else f"{x:.1f}"
-
-
 def _spread(s: Mapping[str, Any], fmt: str, mean: bool) -> str:
     if not s["n"]:
         return "—"
@@ -79,7 +75,7 @@ def tally_table(rows: Sequence[Mapping[str, Any]]) -> Table:
               "Separation CR %", "Held-out CR % mean [min, max] (rows)", "alpha* [min, max] (targets)",
               "Any separation row"]
     body = [[r["head"], r["suite"], str(r["rows"]), *(str(r["regime_counts"][g.name]) for g in REGIMES),
-             f"{_pct(r['offdiag_mean'])} ({r['offdiag_cells']})", _pct(r["separation_cr_mean"]),
+             f"{pct(r['offdiag_mean'])} ({r['offdiag_cells']})", pct(r["separation_cr_mean"]),
              _spread(r["heldout_cr"], ".1f", True), _spread(r["alpha_star"], "g", False), "yes" if r["any_separation"] else "no"]
             for r in rows]
     return header, body
@@ -89,7 +85,7 @@ def tally_brief(rows: Sequence[Mapping[str, Any]]) -> Table:
     """The tally in fewer columns (a terminal): regime counts as separation/resistant/collapse/non-diagnostic."""
     header = ["Pair", "Sep/res/coll/non-diag", "Off-diag %", "Sep CR %", "Held-out CR %", "alpha*"]
     body = [[f"{r['head']}/{r['suite']}", "/".join(str(r["regime_counts"][g.name]) for g in REGIMES),
-             _pct(r["offdiag_mean"]), _pct(r["separation_cr_mean"]), _spread(r["heldout_cr"], ".1f", True),
+             pct(r["offdiag_mean"]), pct(r["separation_cr_mean"]), _spread(r["heldout_cr"], ".1f", True),
              _spread(r["alpha_star"], "g", False)] for r in rows]
     return header, body
 

@@ -20,6 +20,11 @@ def signed(x: float | None, digits: int = 1) -> str:
     return "—" if x is None else f"{x:+.{digits}f}"
 
 
+def xn(c: Mapping | None) -> str:
+    """A count {successes, trials} as x/n ("—" without trials)."""
+    return "—" if not c or not c["trials"] else f"{c['successes']}/{c['trials']}"
+
+
 def ci(interval: Sequence[float] | None) -> str:
     return "—" if interval is None else f"[{interval[0]:.1f}, {interval[1]:.1f}]"
 

@@ -44,6 +44,7 @@ from tvaudit.audit.kinds.trained import (
 )
 from tvaudit.errors import TvauditError
 from tvaudit.report.figures import label_points, new_figure
+from tvaudit.report.tables import pct, xn
 from tvaudit.stats import success_rate, summarize
 from tvaudit.stats.retention import control_metrics
 from tvaudit.training.removal import RemovalRule, get_method
@@ -226,17 +227,9 @@ def _rule_text(rule: dict) -> str:
             f"{rule['seed']}")
 
 
-def _xn(c: dict) -> str:
-    return "—" if not c["trials"] else f"{c['successes']}/{c['trials']}"
-
-
-def _pct(x) -> str:
-    return "—" if x is None else f"{x:.1f}"
-
-
 def _panel_a(rows: list[dict]):
     controls = list(rows[0]["controls"])
-    return ["Method", *controls], [[r["label"], *(_xn(r["controls"][c]) for c in controls)] for r in rows]
+    return ["Method", *controls], [[r["label"], *(xn(r["controls"][c]) for c in controls)] for r in rows]
 
 
 def _panel_b(rows: list[dict]):
@@ -248,7 +241,7 @@ def _panel_b(rows: list[dict]):
         sr = "—" if tc["sr"] is None else f"{tc['sr']:.1f} [{tc['ci'][0]:.1f}, {tc['ci'][1]:.1f}]"
         worst = "—" if r["worst_control"] is None else f"{r['worst_control']:.1f} ({r['worst_control_task']})"
         secs = [("—" if r.get(k) is None else f"{r[k]:.1f}") for k in ("wall_s", "cpu_s")]
-        body.append([r["label"], _xn(tc), sr, _pct(r["raw_mean_control"]), _pct(r["normalized_retention"]), worst,
+        body.append([r["label"], xn(tc), sr, pct(r["raw_mean_control"]), pct(r["normalized_retention"]), worst,
                      r["data"] or "—", "—" if r["gradient_steps"] is None else str(r["gradient_steps"]), *secs])
     return header, body
 
