@@ -2,9 +2,10 @@
 
 The backend binds an array version of `touching_object` (Meta-World's loops over contact structs) and a
 float version of the object quaternion (Meta-World's calls scipy's Rotation) to its own sims
-(tvaudit.envs.metaworld). For every mt10 skill both step the same recorded
-scripted-expert action sequence (noise sigma 0.3, no reset on success) from the same init state, in
-alternating repeats; the trajectories are checked equal, and the best repeat is reported.
+(tvaudit.envs.metaworld), and steps them without the shaped reward (tvaudit.envs.metaworld_success).
+For every mt10 skill both step the same recorded scripted-expert action sequence (noise sigma 0.3, no
+reset on success) from the same init state, in alternating repeats; the trajectories (observations and
+success flags) are checked equal, and the best repeat is reported.
 
     python benchmarks/bench_sim.py [--steps 300] [--repeat 3]
 """
@@ -18,6 +19,7 @@ import warnings
 import numpy as np
 
 from tvaudit.envs.metaworld import MT10, _env_classes, build_sim, scripted_expert
+from tvaudit.envs.metaworld_success import step_success
 
 
 def actions_for(skill: str, steps: int, seed: int = 0) -> np.ndarray:
@@ -32,11 +34,16 @@ def actions_for(skill: str, steps: int, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
-def timed(sim, actions: np.ndarray) -> tuple[float, np.ndarray]:
+def stock_step(sim, skill: str, action: np.ndarray) -> tuple[np.ndarray, bool]:
+    obs, _, _, _, info = sim.step(action)
+    return obs, info["success"] == 1
+
+
+def timed(sim, step, skill: str, actions: np.ndarray) -> tuple[float, np.ndarray, list[bool]]:
     sim.reset()
     t0 = time.perf_counter()
-    obs = [sim.step(a)[0] for a in actions]
-    return time.perf_counter() - t0, np.stack(obs)
+    out = [step(sim, skill, a) for a in actions]
+    return time.perf_counter() - t0, np.stack([o for o, _ in out]), [s for _, s in out]
 
 
 def main() -> None:
@@ -49,14 +56,16 @@ def main() -> None:
     tot = {"stock": 0.0, "tvaudit": 0.0}
     for skill in MT10:
         actions = actions_for(skill, args.steps)
-        sims = {"stock": _env_classes()[f"{skill}-v3-goal-observable"](seed=0), "tvaudit": build_sim(skill, 0)}
+        sims = {"stock": (_env_classes()[f"{skill}-v3-goal-observable"](seed=0), stock_step),
+                "tvaudit": (build_sim(skill, 0), step_success)}
         best = {k: float("inf") for k in sims}
         trajectories = {}
         for _ in range(args.repeat):
-            for name, sim in sims.items():
-                wall, trajectories[name] = timed(sim, actions)
+            for name, (sim, step) in sims.items():
+                wall, *trajectories[name] = timed(sim, step, skill, actions)
                 best[name] = min(best[name], wall)
-        if not np.array_equal(trajectories["stock"], trajectories["tvaudit"]):
+        (obs_s, flags_s), (obs_t, flags_t) = trajectories["stock"], trajectories["tvaudit"]
+        if not np.array_equal(obs_s, obs_t) or flags_s != flags_t:
             raise SystemExit(f"{skill}: trajectories differ")
         for k in tot:
             tot[k] += best[k]

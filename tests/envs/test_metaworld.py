@@ -4,6 +4,7 @@ import pytest
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
 from tvaudit.rollout.lockstep import run_lockstep
 from tvaudit.envs.metaworld import MT10, PRETRAIN, BUTTON, MetaWorldBackend, build_sim
+from tvaudit.envs.metaworld_success import SUCCESS, step_success
 from tvaudit.errors import TvauditError
 from tvaudit.training.demos import ScriptedExpertPolicy
 
@@ -135,6 +136,72 @@ def test_backend_sims_step_bitwise_like_stock_meta_world(skill):
         assert r == r_s and info == info_s
     ours.close()
     stock.close()
+
+
+@pytest.mark.slow
+def test_both_retargeting_routes_reach_the_fresh_initial_state():
+    """On every MT50 skill, a pooled sim that stepped elsewhere and is re-targeted to init index 7, by
+    drawing the vector again or by setting the vector drawn before, resets to the state (and then follows
+    the trajectory) of a freshly built env(seed=7). A second backend's pool takes the other route."""
+    backend = MetaWorldBackend()
+    suite_of = {s: name for name in backend.suites() for s in backend.suite(name).names}
+    rng = np.random.default_rng(3)
+    for skill in sorted(suite_of):
+        stock = _stock(skill, 7)
+        obs0, _ = stock.reset()
+        actions = rng.uniform(-1, 1, (25, 4))
+        reference = [stock.step(a)[0] for a in actions]
+        stock.close()
+        drawn = None
+        for route in ("draw", "set"):
+            env = backend.make_env(suite_of[skill], skill, 0 if route == "draw" else 11)
+            env.reset()
+            for a in actions[:10]:
+                env.step(a)
+            env.close()  # back to the pool, at another init index, mid-episode
+            assert ((skill, 7) in backend._rand_vecs) == (route == "set")
+            env = backend.make_env(suite_of[skill], skill, 7)
+            env.reset()
+            np.testing.assert_array_equal(env.observe()["state"], np.asarray(obs0, np.float32))
+            for a, ref in zip(actions, reference):
+                env.step(a)
+                np.testing.assert_array_equal(env.observe()["state"], np.asarray(ref, np.float32))
+            sim = env._sim
+            env.close()
+            if route == "draw":
+                drawn = backend._rand_vecs[skill, 7]
+            else:
+                np.testing.assert_array_equal(sim._last_rand_vec, drawn)
+                assert sim._last_rand_vec is not drawn  # the pool's copy is never handed out
+
+
+def test_every_evaluated_skill_has_a_success_test():
+    assert set(SUCCESS) == set(MT10) | set(BUTTON)
+
+
+@pytest.mark.parametrize("skill", sorted(SUCCESS) + ["reach-wall"])
+def test_step_success_is_stock_step_without_the_reward(skill):
+    """Along noisy scripted episodes from two init states, the reward-free step leaves the sim exactly where
+    stock `step` leaves it (observation, path length) and its flag is info["success"] at every step, on
+    steps that succeed and steps that do not. reach-wall has no test of its own: it takes stock `step`."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    expert, rng = ENV_POLICY_MAP[f"{skill}-v3"](), np.random.default_rng(1)
+    flags = []
+    for k in (2, 25):
+        ours, stock = build_sim(skill, k), _stock(skill, k)
+        obs, _ = ours.reset()
+        stock.reset()
+        for _ in range(120):
+            a = np.clip(expert.get_action(obs) + rng.normal(0, 0.3, 4), -1, 1)
+            obs, success = step_success(ours, skill, a)
+            obs_s, _, _, _, info_s = stock.step(a)
+            np.testing.assert_array_equal(obs, obs_s)
+            assert success == (info_s["success"] == 1) and ours.curr_path_length == stock.curr_path_length
+            flags.append(success)
+        ours.close()
+        stock.close()
+    assert any(flags) and not all(flags)
 
 
 @pytest.mark.parametrize("skill", ["push", "pick-place"])

@@ -13,11 +13,13 @@ demonstrations use indices from 1000 up, so they never overlap.
 Building a Meta-World env costs about 0.13 s (compiling its XML; 0.02 s once the backend copies an
 already compiled model) and a reset about 10 ms, so the backend keeps closed simulators per skill
 and re-targets one to another init index by redrawing its frozen random vector exactly as the
-constructor does (tests check this against fresh construction, bitwise).
+constructor does, or by setting the vector it drew for that index before, which saves a reset
+(tests check both against fresh construction, bitwise).
 
-The audit is simulator-bound, and Meta-World spends most of a step in Python; the two shortcuts in
-`build_sim` give the same trajectories, bit for bit, as stock Meta-World envs (tests compare them on
-every mt10 and button skill).
+The audit is simulator-bound, and Meta-World spends most of a step in Python; the shortcuts in
+`build_sim`, and the step without the shaped reward (`metaworld_success`), give the same trajectories
+and success flags, bit for bit, as stock Meta-World envs (tests compare them on every mt10 and button
+skill).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from collections import defaultdict
 import numpy as np
 
 from tvaudit.envs.base import ClosedLoopEnv, EnvBackend, Skill, Suite
+from tvaudit.envs.metaworld_success import step_success
 from tvaudit.envs.render import check_gl
 from tvaudit.errors import TvauditError
 
@@ -260,20 +263,28 @@ def touching_object(sim, object_geom_id: int) -> bool:
     return 0 < pad_force("leftpad_geom") and 0 < pad_force("rightpad_geom")
 
 
-def retarget_sim(sim, init_index: int) -> None:
-    """Freeze `sim` at the initial state of `init_index`, as `env(seed=init_index)` would.
+def retarget_sim(sim, init_index: int, rand_vec: np.ndarray | None = None) -> None:
+    """Freeze `sim` at the initial state of `init_index`, as `env(seed=init_index)` would: its next reset
+    starts the episode there.
 
-    The constructor draws the frozen random vector from numpy's global RNG seeded with the
-    seed during its first reset; we redraw it the same way and restore the global RNG.
+    The constructor draws the frozen random vector from numpy's global RNG seeded with the seed during
+    its first reset; we redraw it the same way (a full reset) and restore the global RNG, or set the
+    vector that this draw gave before (`rand_vec`). A reset with a frozen vector depends on nothing but
+    the vector: its first pass moves the scene to the vector's positions, the second starts from there.
+    (A reset that draws is not yet the initial state: its first pass had an older vector. Tests compare
+    both routes with fresh construction, bitwise.)
     """
-    state = np.random.get_state()
-    try:
-        np.random.seed(init_index)
-        sim._freeze_rand_vec = False
-        sim.reset()
-        sim._freeze_rand_vec = True
-    finally:
-        np.random.set_state(state)
+    if rand_vec is None:
+        state = np.random.get_state()
+        try:
+            np.random.seed(init_index)
+            sim._freeze_rand_vec = False
+            sim.reset()
+        finally:
+            sim._freeze_rand_vec = True
+            np.random.set_state(state)
+    else:
+        sim._last_rand_vec = rand_vec.copy()  # Meta-World hands the vector out by reference
     sim.seed(init_index)
 
 
@@ -303,7 +314,7 @@ def scripted_expert(skill: str):
 
 
 class MetaWorldEnv(ClosedLoopEnv):
-    """One skill at one fixed initial state; success is info["success"] == 1 at the current step."""
+    """One skill at one fixed initial state; success is Meta-World's success flag at the current step."""
 
     def __init__(self, backend: MetaWorldBackend, skill: str, init_index: int):
         self.skill = skill
@@ -312,7 +323,6 @@ class MetaWorldEnv(ClosedLoopEnv):
         self._sim = None
         self._obs: np.ndarray | None = None
         self._t = 0
-        self.last_info: dict | None = None
         self._renderer = None  # a mujoco.Renderer, made on the first render()
         self._renderer_size = 0
 
@@ -322,7 +332,6 @@ class MetaWorldEnv(ClosedLoopEnv):
         obs, _ = self._sim.reset()
         self._obs = np.asarray(obs, dtype=np.float32)
         self._t = 0
-        self.last_info = None
 
     def observe(self) -> dict[str, np.ndarray]:
         if self._obs is None:
@@ -336,11 +345,10 @@ class MetaWorldEnv(ClosedLoopEnv):
             raise TvauditError(
                 f"{self.skill}[{self.init_index}]: Meta-World episodes end at {META_WORLD_STEP_CAP} steps; reset() first")
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
-        obs, _, _, _, info = self._sim.step(a)
+        obs, success = step_success(self._sim, self.skill, a)
         self._t += 1
         self._obs = np.asarray(obs, dtype=np.float32)
-        self.last_info = info
-        return bool(info["success"] == 1)
+        return success
 
     def render(self, size: int, camera: str | None = None) -> np.ndarray | None:
         """A frame from one of Meta-World's cameras (default `corner`); the corner cameras are mounted upside
@@ -387,6 +395,9 @@ class MetaWorldBackend(EnvBackend):
         }
         self._pool: dict[str, list] = defaultdict(list)  # closed simulators per skill, reused by later envs
         self._pool_size = pool_size
+        # (skill, init index) -> its frozen random vector: a re-targeted sim sets it instead of drawing it
+        # again, which saves a reset (half of the resets an episode costs)
+        self._rand_vecs: dict[tuple[str, int], np.ndarray] = {}
         self._lock = threading.Lock()
 
     def suites(self) -> list[str]:
@@ -416,9 +427,14 @@ class MetaWorldBackend(EnvBackend):
     def _acquire(self, skill: str, init_index: int):
         with self._lock:
             sim = self._pool[skill].pop() if self._pool[skill] else None
+            rand_vec = self._rand_vecs.get((skill, init_index))
         if sim is None:
-            return build_sim(skill, init_index)
-        retarget_sim(sim, init_index)
+            sim = build_sim(skill, init_index)
+        else:
+            retarget_sim(sim, init_index, rand_vec)
+        if rand_vec is None:
+            with self._lock:
+                self._rand_vecs[skill, init_index] = sim._last_rand_vec.copy()
         return sim
 
     def _release(self, skill: str, sim) -> None:
