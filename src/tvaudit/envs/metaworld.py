@@ -10,8 +10,8 @@ Init index k of a skill is Meta-World's fixed initial state for seed k (the stat
 built `env(seed=k)` resets to). Indices 0-19 are the selection split, 20-39 the held-out split;
 demonstrations use indices from 1000 up, so they never overlap.
 
-Building a Meta-World env costs about 0.13 s (compiling its XML; 0.02 s once the backend copies an
-already compiled model) and a reset about 10 ms, so the backend keeps closed simulators per skill
+Building a Meta-World env costs about 0.13 s (compiling its XML; about 0.03 s once the backend copies
+an already compiled model) and a reset about 8 ms, so the backend keeps closed simulators per skill
 and re-targets one to another init index by redrawing its frozen random vector exactly as the
 constructor does, or by setting the vector it drew for that index before, which saves a reset
 (tests check both against fresh construction, bitwise).
