@@ -140,9 +140,9 @@ def test_backend_sims_step_bitwise_like_stock_meta_world(skill):
 
 @pytest.mark.slow
 def test_both_retargeting_routes_reach_the_fresh_initial_state():
-    """On every MT50 skill, a pooled sim that stepped elsewhere and is re-targeted to init index 7, by
-    drawing the vector again or by setting the vector drawn before, resets to the state (and then follows
-    the trajectory) of a freshly built env(seed=7). A second backend's pool takes the other route."""
+    """On every MT50 skill, a pooled sim that stepped elsewhere and is re-targeted to init index 7 resets to the
+    state (and then follows the trajectory) of a freshly built env(seed=7): the first time by drawing the vector
+    again, the second time (the sim was at index 11 meanwhile) by setting the vector stored from the first."""
     backend = MetaWorldBackend()
     suite_of = {s: name for name in backend.suites() for s in backend.suite(name).names}
     rng = np.random.default_rng(3)
