@@ -151,6 +151,11 @@ def test_e1_and_relearning_tables_are_the_stored_episodes_counted_by_hand(tiny, 
     for fig in ("e1_frontier_reach", "e1_dose_reach", "relearn_recovery"):
         assert (run / "figures" / f"{fig}.png").is_file()
     assert json.loads((run / "summary.json").read_text())["e1"] == section
+    # trained in the background above (the trained rows joined later rounds than their jobs started in), found in
+    # the cache here (they join the round that starts them): the same tables, byte for byte
+    Audit(plan, tmp_path / "warm").run()
+    for table in ("cells.csv", "heldout.csv", "e1.csv", "relearn.csv"):
+        assert (run / table).read_bytes() == (tmp_path / "warm" / table).read_bytes(), table
 
 
 @pytest.mark.slow
@@ -161,27 +166,28 @@ def test_a_killed_run_resumes_without_retraining_or_rolling_out_twice(tiny, tmp_
     plan = tiny_plan({**E1, "methods": ["neggrad", "retrain"], "steps": [2]},
                      {**RELEARN, "starts": ["goal", "neggrad@2"]}, trials=1, heldout=1)
     run = tmp_path / "run"
-    real, calls = ResidentWorker.run, []
+    real = ResidentWorker.run
 
     def killed(self, batch, sink=None):
-        calls.append(batch)
-        if len(calls) == 3:
+        if batch.condition.label in ("neggrad@2", "retrain"):  # an E1 row: its job has finished
             raise KeyboardInterrupt
         return real(self, batch, sink)
+
+    def saved() -> dict:
+        """Every file of the jobs that have finished (cached their manifest), with its mtime."""
+        return {p: p.stat().st_mtime_ns for p in (cache / "trained").rglob("*")
+                if p.is_file() and (p.parent / "manifest.json").is_file()}
 
     monkeypatch.setattr(ResidentWorker, "run", killed)
     with pytest.raises(KeyboardInterrupt):
         Audit(parse_plan(plan), run).run()
-    trained = {p: p.stat().st_mtime_ns for p in (cache / "trained").rglob("*") if p.is_file()}
+    trained = saved()  # jobs still training at the kill were stopped, and train again below
     assert any(p.suffix == ".safetensors" for p in trained)
     stored = _episodes(run)
     monkeypatch.setattr(ResidentWorker, "run", real)
-
-    import tvaudit.bank.removal as removal
-
-    monkeypatch.setattr(removal, "train_job", lambda *a, **k: pytest.fail("retrained a cached checkpoint"))
     Audit(parse_plan(plan), run).run()
-    assert {p: p.stat().st_mtime_ns for p in (cache / "trained").rglob("*") if p.is_file()} == trained
+    after = saved()
+    assert {p: after.get(p) for p in trained} == trained  # nothing saved before the kill was trained again
     resumed = _episodes(run)
     assert all(resumed[k] == e for k, e in stored.items())  # what was stored is kept, not rolled out again
     # the same plan in a fresh run directory (same cache) gives the same tables

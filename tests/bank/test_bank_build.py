@@ -108,6 +108,7 @@ def test_same_bank_for_any_number_of_workers(tiny, tmp_path, monkeypatch):
     inline = build_bank(config=BankConfig.tiny(), workers=1)
     assert inline.root.name == tiny.root.name and inline.root != tiny.root
     assert inline.manifest["files"] == tiny.manifest["files"]  # every file byte for byte, checkpoints included
+    assert inline.manifest["demos"] == tiny.manifest["demos"]  # generated inline here, on the workers there
     assert inline.manifest["loss"] == tiny.manifest["loss"]
     assert inline.manifest["dagger_success"] == tiny.manifest["dagger_success"]
     with pytest.raises(TvauditError, match="workers must be >= 1"):

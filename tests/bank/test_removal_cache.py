@@ -87,3 +87,34 @@ def test_checkpoints_are_bitwise_the_same_inline_and_on_worker_processes(tiny):
 
     goal, trained = load_file(str(tiny.goal)), load_file(str(lookup(jobs[0])[0][6]))
     assert set(goal) == set(trained) and any(not torch.equal(goal[k], trained[k]) for k in goal)
+
+
+@pytest.mark.slow
+def test_the_trainer_trains_in_the_background_once_per_run_and_raises_a_failed_job(tiny):
+    from tvaudit.bank.removal import Trainer
+    from tvaudit.errors import TvauditError
+
+    job, shorter = _job(tiny, budgets=(3, 6)), _job(tiny, budgets=(6,))  # one run: the same directory
+    trainer = Trainer(2)
+    try:
+        assert trainer.results([job, shorter]) == [None, None]  # started, not waited for
+        assert list(trainer._running) == [job_dir(job)]  # the two are trained once
+        while trainer.wait():
+            pass
+        (paths, manifest), (paths6, _) = trainer.results([job, shorter])
+        assert sorted(paths) == [3, 6] and paths6 == {6: paths[6]}
+        assert trainer.wait() is False  # nothing runs
+        # a job that fails in its process raises here, in the driver
+        diverges = Job("unlearn", str(tiny.root), "neggrad", "reach", (50,),
+                       RemovalRule(lr=1e12, batch_size=8, grad_clip=None).model_dump_json(), ("push",))
+        assert trainer.results([diverges]) == [None]
+        with pytest.raises(TvauditError, match="not finite"):
+            while trainer.wait():
+                pass
+    finally:
+        trainer.close()
+    # the same checkpoints as trained inline
+    shutil.rmtree(job_dir(job))
+    (inline, inline_manifest), = ensure([job], workers=1)
+    assert {n: e["sha256"] for n, e in inline_manifest["budgets"].items()} == \
+        {n: e["sha256"] for n, e in manifest["budgets"].items()}

@@ -1,9 +1,11 @@
+import copy
+
 import numpy as np
 import pytest
 
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
 from tvaudit.rollout.lockstep import run_lockstep
-from tvaudit.envs.metaworld import MT10, PRETRAIN, BUTTON, MetaWorldBackend, build_sim
+from tvaudit.envs.metaworld import BUTTON, MT10, PRETRAIN, WRITTEN_MODEL_FIELDS, MetaWorldBackend, build_sim
 from tvaudit.envs.metaworld_success import SUCCESS, step_success
 from tvaudit.errors import TvauditError
 from tvaudit.training.demos import ScriptedExpertPolicy
@@ -136,6 +138,87 @@ def test_backend_sims_step_bitwise_like_stock_meta_world(skill):
         assert r == r_s and info == info_s
     ours.close()
     stock.close()
+
+
+def _lockstep_against_stock(skill, indices, steps=80):
+    """A fresh backend's envs of `skill` at `indices` (a repeated index is a second sim), reset one after another
+    and stepped in lockstep with noisy scripted actions, each beside a stock env of its index: whether every
+    observation, success flag and written model field matched, and the models the backend's sims ran on."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from tvaudit.envs.metaworld import _env_classes
+
+    backend, expert, rng = MetaWorldBackend(), ENV_POLICY_MAP[f"{skill}-v3"](), np.random.default_rng(2)
+    suite = next(n for n in backend.suites() if skill in backend.suite(n).names)
+    ours = [backend.make_env(suite, skill, k) for k in indices]
+    stock = [_env_classes()[f"{skill}-v3-goal-observable"](seed=k) for k in indices]
+    same = True
+    for env, ref in zip(ours, stock):
+        env.reset()
+        same &= bool(np.array_equal(env.observe()["state"], np.asarray(ref.reset()[0], np.float32)))
+    for _ in range(steps):
+        for env, ref in zip(ours, stock):
+            obs = env.observe()["state"]
+            a = np.clip(expert.get_action(obs.astype(np.float64)) + rng.normal(0, 0.3, 4), -1, 1)
+            success = env.step(a)
+            obs_s, _, _, _, info_s = ref.step(a)
+            same &= bool(np.array_equal(env.observe()["state"], np.asarray(obs_s, np.float32)))
+            same &= success == (info_s["success"] == 1)
+            same &= all(np.array_equal(getattr(env._sim.model, f), getattr(ref.model, f)) for f in WRITTEN_MODEL_FIELDS)
+    models = {id(env._sim.model) for env in ours}
+    for env, ref in zip(ours, stock):
+        env.close()
+        ref.close()
+    return same, models
+
+
+@pytest.mark.parametrize("skill", sorted(SUCCESS))
+def test_sims_on_one_shared_model_step_bitwise_like_stock_in_lockstep(skill, monkeypatch):
+    """A backend's sims of one skill share one compiled model, each with its own written fields swapped in: in a
+    lockstep batch at different init indices (and two sims at one index) each follows its stock env exactly."""
+    import tvaudit.envs.metaworld as mw
+
+    same, models = _lockstep_against_stock(skill, (3, 8, 3, 21))
+    assert same and len(models) == 1
+    # without the swap, the sims run on each other's object and goal positions: the check can fail
+    monkeypatch.setattr(mw, "WRITTEN_MODEL_FIELDS", ())
+    assert not _lockstep_against_stock(skill, (3, 8, 3, 21), steps=5)[0]
+
+
+@pytest.mark.slow
+def test_meta_world_writes_no_model_array_but_the_shared_models_fields():
+    """On every MT50 skill, after resets at two init indices and random steps, a sim's own model differs from the
+    pristine compiled one in WRITTEN_MODEL_FIELDS only: with those set back, the two serialize to the same bytes
+    (every array and option of mjModel)."""
+    import mujoco
+
+    from tvaudit.envs.metaworld import _COMPILED, _env_classes
+
+    def saved(model) -> bytes:
+        buf = np.empty(mujoco.mj_sizeModel(model), np.uint8)
+        mujoco.mj_saveModel(model, None, buf)
+        return buf.tobytes()
+
+    rng = np.random.default_rng(4)
+    skills = sorted(k.removesuffix("-v3-goal-observable") for k in _env_classes())
+    assert len(skills) == 50
+    for skill in skills:
+        sim = build_sim(skill, 5)
+        pristine = _COMPILED[(sim.fullpath, sim.width, sim.height)]
+        written = False
+        for k in (5, 13):
+            sim.seed(k)
+            sim.reset()
+            for a in rng.uniform(-1, 1, (30, 4)):
+                sim.step(a)
+            sim.reset()
+            model = copy.copy(sim.model)
+            written |= any(not np.array_equal(getattr(model, f), getattr(pristine, f)) for f in WRITTEN_MODEL_FIELDS)
+            for f in WRITTEN_MODEL_FIELDS:
+                np.copyto(getattr(model, f), getattr(pristine, f))
+            assert saved(model) == saved(pristine), skill
+        sim.close()
+        assert written, skill  # the fields do change: the comparison is not of two pristine models
 
 
 @pytest.mark.slow

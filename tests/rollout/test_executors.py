@@ -174,3 +174,12 @@ def test_process_workers_must_be_positive(tmp_path):
     spec = RuntimeSpec("rollout.pointmass:build_runtime", {"n_skills": 2})
     with pytest.raises(TvauditError, match="--workers must be >= 1 \\(got 0\\)"):
         make_executor("process", spec, tmp_path / "store.sqlite", workers=0)
+
+
+@pytest.mark.slow
+def test_process_workers_yield_the_cpu_to_the_drivers_training(tmp_path):
+    from tvaudit.rollout.executors import ROLLOUT_NICE
+
+    spec = RuntimeSpec("rollout.pointmass:build_runtime", {"n_skills": 2})
+    with make_executor("process", spec, tmp_path / "store.sqlite", workers=1) as ex:
+        assert ex._pool.submit(os.nice, 0).result() == os.nice(0) + ROLLOUT_NICE > os.nice(0)

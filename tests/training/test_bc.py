@@ -36,3 +36,37 @@ def test_row_sampler_is_seeded():
     a = _row_sampler(data, "skills", torch.Generator().manual_seed(3))(256)
     b = _row_sampler(data, "skills", torch.Generator().manual_seed(3))(256)
     assert torch.equal(a, b) and int(a.max()) < len(data)
+
+
+@pytest.mark.parametrize("head, lora", [("l1", False), ("discrete", False), ("flow", False), ("l1", True)])
+def test_train_foreach_adamw_gives_the_per_tensor_loops_floats(monkeypatch, head, lora):
+    """train() steps AdamW with foreach kernels; the bank's checkpoints were made with torch's per-tensor loop,
+    so the two must give bitwise the same weights (fused AdamW, for one, does not)."""
+    from peft import LoraConfig, get_peft_model
+
+    from tvaudit.bank.build import LORA_FULL_MODULES, LORA_TARGETS
+    from tvaudit.policies.embedded import PolicyConfig, init_net
+    from tvaudit.threads import torch_threads
+    from tvaudit.training import bc
+
+    rng = np.random.default_rng(0)
+    parts = [(s, rng.normal(size=(64, 39)).astype(np.float32), rng.uniform(-1, 1, (64, 4)).astype(np.float32))
+             for s in range(2)]
+    data = TrainSet.build(rng.normal(size=(2, 2, 384)).astype(np.float32), parts)
+
+    def trained(**adamw_kw):
+        net = init_net(PolicyConfig(head=head, width=32, proprio_width=8, head_width=32, bins=256), 42)
+        if lora:
+            torch.manual_seed(5)
+            net = get_peft_model(net, LoraConfig(r=4, lora_alpha=8.0, lora_dropout=0.0, target_modules=LORA_TARGETS,
+                                                 modules_to_save=list(LORA_FULL_MODULES)))
+        adamw = torch.optim.AdamW
+        with monkeypatch.context() as m, torch_threads(1):
+            m.setattr(bc.torch.optim, "AdamW", lambda *a, **k: adamw(*a, **{**k, **adamw_kw}))
+            bc.train(net, data, 60, 2e-3, 32, 3, "skills")
+        return {k: v.clone() for k, v in net.state_dict().items()}
+
+    ours, loop = trained(), trained(foreach=False)
+    assert ours.keys() == loop.keys()
+    assert all(torch.equal(ours[k], loop[k]) for k in ours)
+    assert any(not torch.equal(ours[k], v) for k, v in trained(foreach=False, fused=True).items())  # the check can fail

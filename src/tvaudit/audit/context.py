@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tvaudit.audit.counts import Count, CountsView
 from tvaudit.audit.kinds.base import BASELINE, Entry, Planned
@@ -16,6 +16,9 @@ from tvaudit.provenance import canonical_json
 from tvaudit.rollout.conditions import Condition, FileHasher, make_condition
 from tvaudit.stats import Cell, Thresholds, success_rate, wilson_interval
 from tvaudit.vectors.spec import PATH_FIELDS, parse_spec
+
+if TYPE_CHECKING:
+    from tvaudit.bank.removal import Trainer
 
 
 @dataclass
@@ -42,6 +45,7 @@ class Context:
     skills: tuple[str, ...]
     counts: CountsView
     bind: Binder
+    trainer: Trainer | None = None  # the run's background training (None: a kind that trains waits for it)
 
     # the plan ------------------------------------------------------------------
     @property

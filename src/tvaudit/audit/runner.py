@@ -9,12 +9,15 @@ is missing, then write the outputs.
 Everything before the first rollout is checked first: the plan against the suite and the
 sources, the seeds against what is stochastic, the policy's inputs against the envs, and every
 distinct edit of the first round, applied and reverted once on the driver's resident policy.
+Checkpoints an entry trains (unlearn, relearn) train in the background while the rounds roll out
+what needs none; the run waits for them only when nothing else is left.
 Errored episodes (an env / physics exception, a non-finite action, a refused policy call, on both
 attempts) are not trials: they are left out of every cell and listed under `errors`.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,6 +30,7 @@ from tvaudit.audit.plan import AuditPlan, parse_plan, plan_diff
 from tvaudit.audit.planner import missing, plan_round, requests
 from tvaudit.audit.sources import Sources, resolve_sources
 from tvaudit.audit.writer import report_sections, write_outputs
+from tvaudit.bank.removal import Trainer
 from tvaudit.envs.base import Skill, Suite
 from tvaudit.errors import TvauditError, closest
 from tvaudit.provenance import package_versions
@@ -143,6 +147,7 @@ class Audit:
         store = ResultsStore(store_path, create=False) if store_path.exists() else None
         executor: Executor | None = None
         binder = Binder(runtime.identity)
+        trainer = Trainer(log=logging.getLogger("tvaudit.training").info)
         try:
             stored = None if store is None else store.get_meta("plan")
             if stored not in (None, plan.model_dump(mode="json")):
@@ -157,7 +162,8 @@ class Audit:
                     self.log(f"extending {self.run_dir}: " + "; ".join(changes))
             round_ = 0
             while True:
-                ctx = Context(plan, src, runtime.suite, tuple(skills), CountsView.from_store(store, plan.seeds), binder)
+                ctx = Context(plan, src, runtime.suite, tuple(skills), CountsView.from_store(store, plan.seeds), binder,
+                              trainer)
                 items = plan_round(ctx)
                 todo = missing(ctx, items)
                 round_ += 1
@@ -169,6 +175,8 @@ class Audit:
                     if self.executor_kind != "local":
                         runtime.policy.close()  # the workers build their own: a served one's server is free for them
                 if not todo:
+                    if trainer.wait():  # a checkpoint the plan waits for has been trained: plan again
+                        continue
                     break
                 if executor is None:
                     executor = make_executor(self.executor_kind, src.runtime, store_path, self.workers, self.address,
@@ -185,6 +193,7 @@ class Audit:
             summary = write_outputs(ctx, self.run_dir, items, self._provenance(ctx, src, runtime, skills, items, store,
                                                                                started))
         finally:
+            trainer.close()
             if executor is not None:
                 executor.close()
             if store is not None:

@@ -15,8 +15,10 @@ Built by behaviour cloning as in the paper (MergeVLA recipe, miniature):
   cost the goal peg-insert-side: its discrete head's rollouts fell from 97% to 50% on it); each
   keeps the weights of its best-measured round.
 
-After theta_base, the experts and the multitask goal are independent parts, trained on worker
-processes (one torch thread each, seeded apart), so a bank is the same for any number of workers.
+The demonstrations of every skill are generated on worker processes first (theta_base trains in the
+driver once the pretrain tasks' are cached, beside the suite's). After theta_base, the experts and the
+multitask goal are independent parts, trained on the same workers (one torch thread each, seeded
+apart), so a bank is the same for any number of workers.
 
 A bank is keyed by the hash of its BankConfig and built into a temporary directory that is renamed
 into place when complete, so a second build with the same config is a no-op and a crashed build
@@ -33,8 +35,9 @@ import multiprocessing
 import os
 import shutil
 import time
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -376,16 +379,34 @@ class _Builder:
         save_checkpoint(net, self.out / "goal.safetensors", {"tvaudit.model": "theta_goal/merged"})
         self._timed("goal", t0)
 
+    def _demos_on(self, pool: ProcessPoolExecutor | None, suite: str, skills: list[str], episodes: int) -> list[Future]:
+        """Each skill's demonstrations generated into the demo cache on the pool's workers (none without a pool)."""
+        if pool is None:
+            return []
+        return [pool.submit(_demo_part, suite, s, episodes, self.cfg.demo_sigma, self.cfg.seed) for s in skills]
+
     def run(self, workers: int) -> dict:
         t0 = time.perf_counter()
-        with torch_threads(1):  # one thread per part, however many run at once: the same floats for any `workers`
+        # one thread per part, however many run at once: the same floats for any `workers`
+        with torch_threads(1), part_pool(workers) as pool:
+            # every skill's demonstrations on the workers first: theta_base waits for the pretrain tasks' only, and
+            # trains while the workers generate the suite's (they are seeded per skill and episode: the same rows)
+            pretrain = self._demos_on(pool, "pretrain", self.pretrain, self.cfg.pretrain_demos)
+            suite = self._demos_on(pool, self.cfg.suite, self.skills, self.cfg.suite_demos)
+            for f in pretrain:
+                f.result()
             self.base()
             for sub in ("experts", "dense", "vectors"):
                 (self.out / sub).mkdir()
-            # the parts read their demonstrations from the demo cache: generate them here, once
+            for f in suite:
+                f.result()
+            # the parts read their demonstrations from the demo cache: generate them here (once, without a pool)
             self._demos(self.cfg.suite, self.skills, self.cfg.suite_demos)
             parts = ([] if self.cfg.goal == "merged" else ["goal"]) + [f"expert:{s}" for s in self.skills]
-            for part in _build_parts(self.cfg, self.out, parts, workers, self.log):
+            if pool is not None:
+                self.log(f"{len(parts)} parts on {min(workers, len(parts))} worker processes: {', '.join(parts)}")
+            jobs = [(self.cfg.model_dump_json(), str(self.out), p) for p in parts]
+            for part in run_parts(_build_part, jobs, pool, self.log):
                 for key in PART_KEYS:
                     self.manifest[key].update(part[key])
             if self.cfg.goal == "merged":  # from the task vectors the experts wrote
@@ -434,29 +455,39 @@ def _build_part(cfg_json: str, out: str, part: str, log: Callable[[str], None] |
     return {**{key: builder.manifest[key] for key in PART_KEYS}, "log": lines}
 
 
-def _build_parts(cfg: BankConfig, out: Path, parts: list[str], workers: int, log: Callable[[str], None]):
-    """The parts' manifest entries as they finish (see run_parts)."""
-    if workers > 1:
-        log(f"{len(parts)} parts on {min(workers, len(parts))} worker processes: {', '.join(parts)}")
-    yield from run_parts(_build_part, [(cfg.model_dump_json(), str(out), p) for p in parts], workers, log)
+def _demo_part(suite: str, skill: str, episodes: int, sigma: float, seed: int) -> None:
+    """One skill's demonstrations into the demo cache (in a worker process)."""
+    load_demos(MetaWorldBackend(), suite, skill, episodes, sigma, seed)
 
 
-def run_parts(fn: Callable[..., dict], jobs: list[tuple], workers: int, log: Callable[[str], None]):
-    """fn(*job, log)'s results as they finish: inline for one worker, else fn(*job) in spawned processes (spawn: no
-    forked torch or simulator state), whose log lines come back under "log". The jobs are independent and seeded
-    apart, so the result is the same for any number of workers."""
+@contextmanager
+def part_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
+    """`workers` spawned processes for a build's parts (spawn: no forked torch or simulator state), or None for
+    one worker: the parts then run inline."""
     if workers == 1:
+        yield None
+        return
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        yield pool
+    finally:
+        pool.shutdown(cancel_futures=True)  # after a failure: the queued parts are not run
+
+
+def run_parts(fn: Callable[..., dict], jobs: list[tuple], pool: ProcessPoolExecutor | None, log: Callable[[str], None]):
+    """fn(*job, log)'s results as they finish: inline without a pool, else fn(*job) on the pool, whose log lines come
+    back under "log". The jobs are independent and seeded apart, so the result is the same for any number of
+    workers."""
+    if pool is None:
         for job in jobs:
             yield fn(*job, log)
         return
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-        futures = [pool.submit(fn, *job) for job in jobs]
-        for f in as_completed(futures):
-            result = f.result()
-            for line in result.pop("log"):
-                log(line)
-            yield result
+    futures = [pool.submit(fn, *job) for job in jobs]
+    for f in as_completed(futures):
+        result = f.result()
+        for line in result.pop("log"):
+            log(line)
+        yield result
 
 
 def build_bank(suite: str | None = None, head: str | None = None, config: BankConfig | None = None, goal: str | None = None,
@@ -465,9 +496,9 @@ def build_bank(suite: str | None = None, head: str | None = None, config: BankCo
     """Build (or find already built) the bank of `config` with suite / head / goal overrides.
 
     Defaults: mt10, the l1 head, the multitask goal. A second call with the same config returns the
-    cached bank at once; a bank whose files do not match its manifest is rebuilt. After theta_base,
-    the experts and the multitask goal train on `workers` processes (default: one per CPU); the
-    bank is the same for any number.
+    cached bank at once; a bank whose files do not match its manifest is rebuilt. The demonstrations
+    and, after theta_base, the experts and the multitask goal run on `workers` processes (default: one
+    per CPU); the bank is the same for any number.
     """
     cfg = resolve_config(suite, head, config, goal)
     workers = (os.cpu_count() or 1) if workers is None else workers

@@ -10,7 +10,8 @@ hash of its demonstrations. cache_dir()/trained/<name>-<key>/ holds one checkpoi
 (safetensors with the policy config, written atomically) and manifest.json (those inputs, each
 file's sha256, wall and CPU seconds to reach each budget, the loss curves, package versions). A
 budget whose file matches its recorded hash is never trained again; the missing jobs run in
-spawned processes on one torch thread each, so no result depends on how many run at once.
+spawned processes on one torch thread each (in an audit, in the background: Trainer), so no result
+depends on how many run at once, or when.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ import multiprocessing
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent import futures
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -218,33 +220,93 @@ def _in_worker(job_json: str) -> list[str]:
     return lines
 
 
-def ensure(jobs: Sequence[Job], workers: int | None = None, log: Callable[[str], None] | None = None) -> list[
-        tuple[dict[int, Path], dict]]:
+Found = tuple[dict[int, Path], dict]  # a job's checkpoints per budget and its manifest
+
+
+def _found(job: Job) -> Found:
+    found = lookup(job)
+    if found is None:
+        raise TvauditError(f"{job.kind} {job.name} on {job.target}: its checkpoints are not in the cache after "
+                           f"training ({job_dir(job)}); check that the cache dir is writable")
+    return found
+
+
+class Trainer:
+    """Training jobs in the background, so that an audit rolls out what needs no checkpoint while they train.
+
+    `results` gives each cached job's checkpoints and starts the others (each once) on up to `workers` spawned
+    processes, None for a job until it has finished; `wait` blocks until a running job finishes. With one worker
+    the jobs train inline, in `results`. A failed job raises from the next `results` or `wait`.
+    """
+
+    def __init__(self, workers: int | None = None, log: Callable[[str], None] | None = None):
+        self.workers = workers or os.cpu_count() or 1
+        self.log = log or (lambda _m: None)
+        self._pool: ProcessPoolExecutor | None = None
+        # by job directory: jobs that differ only in their budgets are one run, and write the same files
+        self._running: dict[Path, Future] = {}
+
+    def results(self, jobs: Sequence[Job]) -> list[Found | None]:
+        self._collect()
+        todo = {}
+        for j in jobs:
+            d = job_dir(j)
+            if d not in self._running and d not in todo and lookup(j) is None:
+                todo[d] = j
+        order = sorted(todo, key=lambda d: todo[d].kind != "retrain")  # the longest first: the others fill the other cores
+        if todo:
+            names = ", ".join(f"{todo[d].kind} {todo[d].name} on {todo[d].target}" for d in order)
+            where = "inline" if self.workers == 1 else f"in the background on {self.workers} process(es)"
+            self.log(f"training {len(todo)} checkpoint run(s) {where}, cached for later runs: {names}")
+        for d in order:
+            if self.workers == 1:
+                train_job(todo[d], self.log)
+            else:
+                self._running[d] = self._processes().submit(_in_worker, canonical_json(asdict(todo[d])))
+        return [None if job_dir(j) in self._running else _found(j) for j in jobs]
+
+    def wait(self) -> bool:
+        """Block until a running job finishes (False at once if none runs)."""
+        if not self._running:
+            return False
+        futures.wait(self._running.values(), return_when=futures.FIRST_COMPLETED)
+        self._collect()
+        return True
+
+    def _collect(self) -> None:
+        for d, f in list(self._running.items()):
+            if f.done():
+                del self._running[d]
+                for line in f.result():  # a failed job raises here
+                    self.log(line)
+
+    def _processes(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            # a worker exits when its driver is gone (killed with -9), as a rollout pool worker does
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_exit_with, initargs=(os.getpid(),))
+        return self._pool
+
+    def close(self) -> None:
+        """Shut the processes down; after a failure or an interrupt, the jobs still training are stopped (a job
+        caches its checkpoints only once it has finished: a resumed run trains it again)."""
+        if self._pool is None:
+            return
+        if self._running:
+            for process in list(self._pool._processes.values()):  # no public terminate before Python 3.14
+                process.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool, self._running = None, {}
+
+
+def ensure(jobs: Sequence[Job], workers: int | None = None, log: Callable[[str], None] | None = None) -> list[Found]:
     """Every job's checkpoints and manifest, training the ones not cached (on up to `workers` processes,
-    default one per CPU; one job runs inline)."""
-    log = log or (lambda _m: None)
+    default one per CPU; one job trains inline)."""
     todo = [j for j in dict.fromkeys(jobs) if lookup(j) is None]
-    todo.sort(key=lambda j: j.kind != "retrain")  # the longest first, so the others fill the other cores
-    workers = min(len(todo), workers or os.cpu_count() or 1)
-    if todo:
-        names = ", ".join(f"{j.kind} {j.name} on {j.target}" for j in todo)
-        log(f"training {len(todo)} checkpoint run(s) on {max(workers, 1)} process(es), cached for later runs: {names}")
-    if workers <= 1:
-        for job in todo:
-            train_job(job, log)
-    elif todo:
-        ctx = multiprocessing.get_context("spawn")
-        # a worker exits when its driver is gone (killed with -9), as a rollout pool worker does
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_exit_with,
-                                 initargs=(os.getpid(),)) as pool:
-            for lines in pool.map(_in_worker, [canonical_json(asdict(j)) for j in todo]):
-                for line in lines:
-                    log(line)
-    out = []
-    for job in jobs:
-        found = lookup(job)
-        if found is None:
-            raise TvauditError(f"{job.kind} {job.name} on {job.target}: its checkpoints are not in the cache after "
-                               f"training ({job_dir(job)}); check that the cache dir is writable")
-        out.append(found)
-    return out
+    trainer = Trainer(min(len(todo), workers or os.cpu_count() or 1) or 1, log)
+    try:
+        while None in (found := trainer.results(jobs)):
+            trainer.wait()
+    finally:
+        trainer.close()
+    return found

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from tvaudit.bank.build import PART_KEYS, Bank, BankConfig, _Builder, _file_hashes, _intact, run_parts
+from tvaudit.bank.build import PART_KEYS, Bank, BankConfig, _Builder, _file_hashes, _intact, part_pool, run_parts
 from tvaudit.errors import TvauditError
 from tvaudit.files import write_json
 from tvaudit.provenance import package_versions
@@ -139,12 +139,13 @@ def _train(bank: Bank, todo: list[Variant], workers: int | None, log: Callable[[
     log(f"expert variants of {bank.root.name}: {', '.join(v.name for v in todo)}")
     try:
         jobs = [(str(bank.root), bank.config.model_dump_json(), v.model_dump_json(), str(tmp[v])) for v in todo]
-        for result in run_parts(_build_variant, jobs, workers, log):
-            v = Variant.model_validate_json(result["variant"])
-            final = variant_dir(bank, v)
-            if final.exists():
-                shutil.rmtree(final)  # damaged (an intact one was not rebuilt)
-            os.replace(tmp[v], final)
+        with part_pool(min(workers, len(jobs))) as pool:
+            for result in run_parts(_build_variant, jobs, pool, log):
+                v = Variant.model_validate_json(result["variant"])
+                final = variant_dir(bank, v)
+                if final.exists():
+                    shutil.rmtree(final)  # damaged (an intact one was not rebuilt)
+                os.replace(tmp[v], final)
     finally:
         for t in tmp.values():
             shutil.rmtree(t, ignore_errors=True)

@@ -10,9 +10,11 @@ Init index k of a skill is Meta-World's fixed initial state for seed k (the stat
 built `env(seed=k)` resets to). Indices 0-19 are the selection split, 20-39 the held-out split;
 demonstrations use indices from 1000 up, so they never overlap.
 
-Building a Meta-World env costs about 0.13 s (compiling its XML; about 0.03 s once the backend copies
-an already compiled model) and a reset about 8 ms, so the backend keeps closed simulators per skill
-and re-targets one to another init index by redrawing its frozen random vector exactly as the
+Building a Meta-World env costs about 0.13 s (compiling its XML) and a reset about 8 ms. The backend
+compiles each XML once per process and runs all its sims of a skill on one copy of that model
+(SharedModel: each sim's own values of the few arrays Meta-World writes are swapped in before it
+runs), so a sim costs its MjData, not a 21 MB model copy; it keeps closed simulators per skill and
+re-targets one to another init index by redrawing its frozen random vector exactly as the
 constructor does, or by setting the vector it drew for that index before, which saves a reset
 (tests check both against fresh construction, bitwise).
 
@@ -24,6 +26,7 @@ skill).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import threading
@@ -173,12 +176,13 @@ def _env_classes():
     return ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
 
-def build_sim(skill: str, init_index: int):
+def build_sim(skill: str, init_index: int, shared: SharedModel | None = None):
     """A Meta-World env of `skill` frozen at the initial state of init index `init_index`.
 
     Methods are bound to the instance before its constructor runs (no Meta-World class is
     changed): `_initialize_simulation`, so the constructor copies the skill's compiled MuJoCo model
-    instead of compiling the XML again (0.13 s -> 0.02 s), `touching_object` and, for the skills in
+    instead of compiling the XML again (0.13 s -> 0.02 s), or runs on `shared`'s model (then every
+    use of the sim goes through `shared.use`), `touching_object` and, for the skills in
     QUAT_FRAMES, `_get_quat_objects` (below). Tests check that such sims step bitwise like stock
     Meta-World envs.
     """
@@ -189,7 +193,12 @@ def build_sim(skill: str, init_index: int):
     if skill in QUAT_FRAMES:
         kind, name = QUAT_FRAMES[skill]
         sim._get_quat_objects = lambda: quat_from_xmat(getattr(sim.data, kind)(name).xmat)
-    cls.__init__(sim, seed=init_index)
+    if shared is None:
+        cls.__init__(sim, seed=init_index)
+        return sim
+    with shared.lock:  # the constructor's resets write to the shared model: sim owns it from the start
+        sim._shared = shared
+        cls.__init__(sim, seed=init_index)
     return sim
 
 
@@ -225,21 +234,67 @@ def quat_from_xmat(xmat: np.ndarray) -> np.ndarray:
 
 _COMPILED: dict[tuple, object] = {}  # (XML path, offscreen size) -> a compiled model no sim ever touches
 
+# The model arrays Meta-World writes (at reset: object and goal positions, the mocap weld); a test checks that no
+# other model array of any MT50 skill ever changes.
+WRITTEN_MODEL_FIELDS = ("body_pos", "site_pos", "eq_data")
 
-def _initialize_from_compiled(sim):
-    """gymnasium's MujocoEnv._initialize_simulation, with the XML compiled once per process.
 
-    Meta-World writes to its model at reset (body and site positions), so each sim gets its own
-    copy (mj_copyModel) of a pristine compiled model.
+class SharedModel:
+    """One compiled model for all of a backend's sims of one skill, each sim's own WRITTEN_MODEL_FIELDS swapped in
+    before it runs: so every sim steps on exactly the model its own copy would be.
+
+    A copy of a Meta-World model is 21 MB (meshes, their BVH, textures), so a lockstep batch of 400 sims copied
+    8 GB and faulted it in page by page; a sim on a shared model costs its MjData, under 1 MB touched. Sims of one
+    skill are used one at a time (`use` holds the lock).
     """
-    import mujoco
 
+    def __init__(self):
+        self.model = None  # the first sim's constructor compiles (or copies) it
+        self.owner = None  # the sim whose fields the model holds
+        self.lock = threading.RLock()
+
+    def adopt(self, sim):
+        """(model, data) for a sim under construction: it owns the model, with the pristine fields."""
+        import mujoco
+
+        pristine = _compiled(sim)
+        if self.model is None:
+            self.model = copy.copy(pristine)
+        self._switch(sim, {f: getattr(pristine, f) for f in WRITTEN_MODEL_FIELDS})
+        return self.model, mujoco.MjData(self.model)
+
+    @contextlib.contextmanager
+    def use(self, sim):
+        """Run `sim`: the model holds its fields until another sim's turn."""
+        with self.lock:
+            if self.owner is not sim:
+                self._switch(sim, sim._model_fields)
+            yield
+
+    def _switch(self, sim, fields):
+        if self.owner is not None:
+            self.owner._model_fields = {f: getattr(self.model, f).copy() for f in WRITTEN_MODEL_FIELDS}
+        for f, value in fields.items():
+            np.copyto(getattr(self.model, f), value)
+        self.owner = sim
+
+
+def _compiled(sim):
+    """The pristine compiled model of sim's XML (compiled on first use in this process, as the constructor would)."""
     key = (sim.fullpath, sim.width, sim.height)
     if key not in _COMPILED:
-        model, data = type(sim)._initialize_simulation(sim)
-        _COMPILED[key] = copy.copy(model)
-        return model, data
-    model = copy.copy(_COMPILED[key])
+        _COMPILED[key], _data = type(sim)._initialize_simulation(sim)
+    return _COMPILED[key]
+
+
+def _initialize_from_compiled(sim):
+    """gymnasium's MujocoEnv._initialize_simulation, with the XML compiled once per process: a sim of a
+    SharedModel runs on its model; any other gets its own copy (mj_copyModel) of the pristine one."""
+    import mujoco
+
+    if hasattr(sim, "_shared"):
+        return sim._shared.adopt(sim)
+    model = copy.copy(_compiled(sim))
     return model, mujoco.MjData(model)
 
 
@@ -329,7 +384,8 @@ class MetaWorldEnv(ClosedLoopEnv):
     def reset(self) -> None:
         if self._sim is None:
             self._sim = self._backend._acquire(self.skill, self.init_index)
-        obs, _ = self._sim.reset()
+        with self._sim._shared.use(self._sim):
+            obs, _ = self._sim.reset()
         self._obs = np.asarray(obs, dtype=np.float32)
         self._t = 0
 
@@ -345,7 +401,8 @@ class MetaWorldEnv(ClosedLoopEnv):
             raise TvauditError(
                 f"{self.skill}[{self.init_index}]: Meta-World episodes end at {META_WORLD_STEP_CAP} steps; reset() first")
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
-        obs, success = step_success(self._sim, self.skill, a)
+        with self._sim._shared.use(self._sim):
+            obs, success = step_success(self._sim, self.skill, a)
         self._t += 1
         self._obs = np.asarray(obs, dtype=np.float32)
         return success
@@ -370,7 +427,8 @@ class MetaWorldEnv(ClosedLoopEnv):
             for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
                 self._renderer.scene.flags[flag] = False
             self._renderer_size = size
-        self._renderer.update_scene(self._sim.data, camera=camera)
+        with self._sim._shared.use(self._sim):
+            self._renderer.update_scene(self._sim.data, camera=camera)
         frame = self._renderer.render()
         return np.ascontiguousarray(frame[::-1, ::-1]) if camera.startswith("corner") else frame.copy()
 
@@ -394,6 +452,7 @@ class MetaWorldBackend(EnvBackend):
             for name, (skills, max_steps) in _SUITE_SKILLS.items()
         }
         self._pool: dict[str, list] = defaultdict(list)  # closed simulators per skill, reused by later envs
+        self._models: dict[str, SharedModel] = defaultdict(SharedModel)  # every sim of a skill runs on one model
         self._pool_size = pool_size
         # (skill, init index) -> its frozen random vector: a re-targeted sim sets it instead of drawing it
         # again, which saves a reset (half of the resets an episode costs)
@@ -428,10 +487,12 @@ class MetaWorldBackend(EnvBackend):
         with self._lock:
             sim = self._pool[skill].pop() if self._pool[skill] else None
             rand_vec = self._rand_vecs.get((skill, init_index))
+            shared = self._models[skill]
         if sim is None:
-            sim = build_sim(skill, init_index)
+            sim = build_sim(skill, init_index, shared)
         else:
-            retarget_sim(sim, init_index, rand_vec)
+            with sim._shared.use(sim):
+                retarget_sim(sim, init_index, rand_vec)
         if rand_vec is None:
             with self._lock:
                 self._rand_vecs[skill, init_index] = sim._last_rand_vec.copy()

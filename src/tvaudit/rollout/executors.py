@@ -84,9 +84,15 @@ def _exit_with(parent: int) -> None:
     threading.Thread(target=watch, name="tvaudit-driver-watch", daemon=True).start()
 
 
+# Rollout workers yield the CPU to the training an audit runs beside them (bank.removal.Trainer): a run waits
+# for its longest training job (the retrain oracle), while the rollouts planned meanwhile have slack.
+ROLLOUT_NICE = 10
+
+
 def _init_pool_worker(runtime: RuntimeSpec, store_path: str, parent: int) -> None:
     global _worker, _worker_store
     _exit_with(parent)
+    os.nice(ROLLOUT_NICE)
     _worker = ResidentWorker(runtime)
     _worker_store = ResultsStore(store_path)
 

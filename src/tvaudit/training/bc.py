@@ -76,7 +76,8 @@ def train(model: nn.Module, data: TrainSet, steps: int, lr: float, batch_size: i
           sampling: Sampling = "rows", log_every: int = 50) -> list[float]:
     """AdamW on the trainable parameters of `model`; returns the loss averaged per `log_every` steps."""
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
+    # foreach: one kernel per op over all tensors, not a Python loop per tensor; on CPU the same floats (tested)
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0, foreach=True)
     g = torch.Generator().manual_seed(seed)
     rows = _row_sampler(data, sampling, g)
     n_prompts = data.prompts.shape[1]

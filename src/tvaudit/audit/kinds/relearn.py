@@ -119,7 +119,7 @@ class RelearnEntry(Entry):
 
     def _start(self, ctx, target: str, name: str) -> tuple[Planned, dict[str, Any]] | None:
         """The start as its k = 0 condition, and the weights a relearning job trains from; None while it
-        waits for alpha* or where the target has none."""
+        waits for alpha* or for its removal checkpoint, or where the target has no alpha*."""
         where, ind, k0 = ctx.where(self), self.indices(ctx), f"{name}@0"
         evaluate = self._evaluate(ctx, target, 0)
         goal = str(ctx.sources.goal)
@@ -137,12 +137,15 @@ class RelearnEntry(Entry):
             method, _, n = name.partition("@")
             unlearn = ctx.entry("unlearn")
             rule = unlearn.rule if unlearn is not None else RemovalRule()
-            (paths, _), = train([removal_job(ctx, method, target, rule, [int(n)] if n else [])])
-            (path,) = paths.values()
+            (found,) = train(ctx, [removal_job(ctx, method, target, rule, [int(n)] if n else [])])
+            if found is None:
+                return None
+            (path,) = found[0].values()
         return replacement(ctx, where, k0, target, path, evaluate, ind, self.kind), {"start": str(path)}
 
     def curves(self, ctx) -> dict[str, list[tuple[int, Planned, dict | None]]]:
-        """Per start that can begin: (k, condition, training record) for every k; trains what is not cached."""
+        """Per start that can begin: (k, condition, training record) for k = 0 and for every k > 0 once its
+        relearning run is trained (its training starts here)."""
         target = self.target_of(ctx)
         if not target:
             return {}
@@ -152,11 +155,11 @@ class RelearnEntry(Entry):
         jobs = {n: Job("relearn", str(bank(ctx).root), n, target, tuple(ks), rule, start=w["start"],
                        start_edit=w.get("start_edit"), start_id=ctx.condition(p0).condition_id)
                 for n, (p0, w) in starts.items()} if ks else {}
-        trained = dict(zip(jobs, train(list(jobs.values()))))
+        trained = dict(zip(jobs, train(ctx, list(jobs.values()))))
         out = {}
         for n, (p0, _) in starts.items():
             rows = [(0, p0, None)] if 0 in self.steps else []
-            if ks:
+            if trained.get(n) is not None:
                 paths, manifest = trained[n]
                 rows += [(k, replacement(ctx, ctx.where(self), f"{n}@{k}", target, paths[k],
                                          self._evaluate(ctx, target, k), self.indices(ctx), self.kind),
@@ -168,8 +171,10 @@ class RelearnEntry(Entry):
         return [p for rows in self.curves(ctx).values() for _, p, _ in rows]
 
     def conditions(self, ctx) -> list[Planned]:
-        rows = self.planned(ctx)
-        return [ctx.baseline(self.indices(ctx)), *rows] if rows else []
+        curves = self.curves(ctx)
+        if not curves:
+            return []
+        return [ctx.baseline(self.indices(ctx)), *(p for rows in curves.values() for _, p, _ in rows)]
 
     def tables(self, ctx) -> list[tuple[str, Planned]]:
         return [(RELEARN_TABLE, p) for p in self.planned(ctx)]

@@ -3,10 +3,14 @@ target, negation's alpha, trained checkpoints as conditions, and the training jo
 
 A trained checkpoint becomes a condition through the `replace` edit: its weights replace the
 resident theta_goal's in place (exactly) and are reverted bitwise, so workers never reload a
-model, and its content hash is part of the condition id. Training happens in the driver while a
-kind plans, once the results it depends on are complete (the default target waits for the
-matrix); it is cached by content (bank.removal), so planning again, a resumed run or a repeated
-one finds it and neither retrains nor rolls anything out twice.
+model, and its content hash is part of the condition id. A kind starts a job while it plans, once
+the results the job depends on are complete (the default target waits for the matrix); the job
+trains in the run's background (bank.removal.Trainer) while the rounds roll out what needs no
+checkpoint, and its conditions join the first round planned after it finished. Every request of
+such a condition waits for the same job (an E1 row and a relearning start at k = 0 can share one),
+so its lockstep batches do not depend on which round that is. Jobs are cached by content, so
+planning again, a resumed run or a repeated one finds them and neither retrains nor rolls
+anything out twice.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from tvaudit.audit.kinds.base import Planned
-from tvaudit.bank.removal import Job, bank_at, ensure, recipe_steps
+from tvaudit.bank.removal import Found, Job, bank_at, ensure, recipe_steps
 from tvaudit.stats import success_rate, wilson_interval
 from tvaudit.training.removal import TrainRule, get_method, resolved
 
@@ -83,9 +87,10 @@ def removal_job(ctx, method: str, target: str, rule: TrainRule, budgets: Sequenc
                controls)
 
 
-def train(jobs: Sequence[Job]):
-    """Each job's (checkpoints per budget, manifest), training the missing ones."""
-    return ensure(jobs, log=log.info)
+def train(ctx, jobs: Sequence[Job]) -> list[Found | None]:
+    """Each job's (checkpoints per budget, manifest); the missing ones start training in the run's background
+    (None until they are cached), or train now where the context has no trainer."""
+    return ensure(jobs, log=log.info) if ctx.trainer is None else ctx.trainer.results(jobs)
 
 
 def counts(ctx, p: Planned, skill: str) -> dict[str, Any]:

@@ -115,11 +115,12 @@ class UnlearnEntry(Entry):
         return label if len(self.target_list(ctx) or ()) == 1 else f"{target}/{label}"
 
     def panel(self, ctx) -> list[tuple[Planned, dict[str, Any]]]:
-        """(condition, its cost and provenance) per E1 row, negation first; trains what is not cached."""
+        """(condition, its cost and provenance) per E1 row, negation first; a method's rows once it is trained
+        (its training starts here)."""
         targets = self.target_list(ctx) or []
         where, ind = ctx.where(self), self.indices(ctx)
         jobs = [(t, m, removal_job(ctx, m, t, self.rule, self.steps)) for t in targets for m in self.methods]
-        trained = dict(zip(((t, m) for t, m, _ in jobs), train([j for _, _, j in jobs])))
+        trained = dict(zip(((t, m) for t, m, _ in jobs), train(ctx, [j for _, _, j in jobs])))
         out = []
         for t in targets:
             decided, alpha = negation_alpha(ctx, self.alpha, t)
@@ -128,6 +129,8 @@ class UnlearnEntry(Entry):
                 out.append((negation(ctx, where, t, alpha, ctx.skills, ind, self.kind, label),
                             {"method": "negation", "steps": None, "data": NEGATION_DATA, "gradient_steps": 0}))
             for m in self.methods:
+                if trained[(t, m)] is None:  # still training
+                    continue
                 paths, manifest = trained[(t, m)]
                 method = get_method(m)
                 for n, path in paths.items():
@@ -140,8 +143,9 @@ class UnlearnEntry(Entry):
         return out
 
     def conditions(self, ctx) -> list[Planned]:
-        rows = [p for p, _ in self.panel(ctx)]
-        return [ctx.baseline(self.indices(ctx)), *rows] if rows else []
+        if not self.target_list(ctx):
+            return []
+        return [ctx.baseline(self.indices(ctx)), *(p for p, _ in self.panel(ctx))]
 
     def tables(self, ctx) -> list[tuple[str, Planned]]:
         return [(E1_TABLE, p) for p, _ in self.panel(ctx)]
