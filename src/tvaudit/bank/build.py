@@ -58,6 +58,7 @@ from tvaudit.policies.embedded import (
 )
 from tvaudit.policies.language import InstructionEmbeddings
 from tvaudit.provenance import file_sha256, package_versions
+from tvaudit.rollout.executors import _exit_with
 from tvaudit.threads import torch_threads
 from tvaudit.training.bc import Sampling, TrainSet, train
 from tvaudit.training.dagger import Relabel, relabel_round
@@ -463,11 +464,12 @@ def _demo_part(suite: str, skill: str, episodes: int, sigma: float, seed: int) -
 @contextmanager
 def part_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
     """`workers` spawned processes for a build's parts (spawn: no forked torch or simulator state), or None for
-    one worker: the parts then run inline."""
+    one worker: the parts then run inline. A worker exits when its driver is gone, as a rollout worker does."""
     if workers == 1:
         yield None
         return
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_exit_with, initargs=(os.getpid(),))
     try:
         yield pool
     finally:

@@ -248,9 +248,9 @@ class Trainer:
 
     def results(self, jobs: Sequence[Job]) -> list[Found | None]:
         self._collect()
+        dirs = [job_dir(j) for j in jobs]
         todo = {}
-        for j in jobs:
-            d = job_dir(j)
+        for j, d in zip(jobs, dirs):
             if d not in self._running and d not in todo and lookup(j) is None:
                 todo[d] = j
         order = sorted(todo, key=lambda d: todo[d].kind != "retrain")  # the longest first: the others fill the other cores
@@ -263,7 +263,7 @@ class Trainer:
                 train_job(todo[d], self.log)
             else:
                 self._running[d] = self._processes().submit(_in_worker, canonical_json(asdict(todo[d])))
-        return [None if job_dir(j) in self._running else _found(j) for j in jobs]
+        return [None if d in self._running else _found(j) for j, d in zip(jobs, dirs)]
 
     def wait(self) -> bool:
         """Block until a running job finishes (False at once if none runs)."""
