@@ -116,6 +116,34 @@ def test_same_bank_for_any_number_of_workers(tiny, tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
+def test_banks_of_one_head_share_theta_base(tiny, cache, tmp_path, monkeypatch):
+    monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
+    lines = []
+    button = build_bank(config=BankConfig.tiny("button"), log=lines.append)  # the mt10 bank's theta_base, reused
+    shared = cache / "banks" / "bases" / button.manifest["base_shared"]
+    assert button.manifest["base_shared"] == tiny.manifest["base_shared"] and shared.is_dir()
+    assert any("theta_base: trained before, for bank " + tiny.root.name in line for line in lines)
+    assert not any("theta_base: BC" in line for line in lines)
+    # the same bank built where no theta_base is shared: every file, demonstration and loss curve the same
+    monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path))
+    lines.clear()
+    alone = build_bank(config=BankConfig.tiny("button"), log=lines.append)
+    assert any("theta_base: BC" in line for line in lines)
+    assert alone.manifest["files"] == button.manifest["files"]
+    for key in ("demos", "embeddings", "loss", "dagger_success"):
+        assert alone.manifest[key] == button.manifest[key]
+    # another base recipe is another theta_base; a damaged shared one is trained again, and replaced
+    assert build_mod.base_key(BankConfig.tiny().model_copy(update={"base_steps": 21}), ["door-close", "reach-wall"]) \
+        != tiny.manifest["base_shared"].removeprefix("l1-")
+    monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
+    (shared / "base.safetensors").write_bytes(b"damaged")
+    lines.clear()
+    again = build_bank(config=BankConfig.tiny("button"), log=lines.append, force=True)
+    assert any("theta_base: BC" in line for line in lines) and again.manifest["files"] == button.manifest["files"]
+    assert (shared / "base.safetensors").read_bytes() == tiny.base.read_bytes()
+
+
+@pytest.mark.slow
 def test_eval_rows_and_wilson(tiny):
     rows = evaluate_bank(tiny, init_indices=range(0, 1))
     assert [(r.model, r.skill) for r in rows] == [

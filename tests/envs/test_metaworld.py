@@ -6,7 +6,7 @@ import pytest
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
 from tvaudit.rollout.lockstep import run_lockstep
 from tvaudit.envs.metaworld import BUTTON, MT10, PRETRAIN, WRITTEN_MODEL_FIELDS, MetaWorldBackend, build_sim
-from tvaudit.envs.metaworld_success import SUCCESS, step_success
+from tvaudit.envs.metaworld_success import SUCCESS, observation, step_success
 from tvaudit.errors import TvauditError
 from tvaudit.training.demos import ScriptedExpertPolicy
 
@@ -285,6 +285,32 @@ def test_step_success_is_stock_step_without_the_reward(skill):
         ours.close()
         stock.close()
     assert any(flags) and not all(flags)
+
+
+def test_observation_is_meta_worlds_on_every_skill():
+    """`observation` gives `_get_obs()`'s values bit for bit and records the same previous frame, on every MT50
+    skill (one, two or no objects), goal shown and hidden, along random steps of two sims in lockstep."""
+    import mujoco
+
+    rng = np.random.default_rng(3)
+    for skill in sorted(set(MT10) | set(BUTTON) | set(PRETRAIN)):
+        ours, theirs = build_sim(skill, 4), build_sim(skill, 4)
+        ours.reset()
+        theirs.reset()
+        for t in range(12):
+            a = rng.uniform(-1, 1, 4)
+            for sim in (ours, theirs):  # the physics of a step, no observation: only the calls below record frames
+                sim.set_xyz_action(a[:3])
+                sim.do_simulation([a[-1], -a[-1]], n_frames=sim.frame_skip)
+                mujoco.mj_forward(sim.model, sim.data)
+            ours._partially_observable = theirs._partially_observable = t % 3 == 0
+            got, want = observation(ours), theirs._get_obs()
+            assert got.dtype == want.dtype and got.shape == want.shape == (39,)
+            np.testing.assert_array_equal(got, want, err_msg=f"{skill} step {t}")
+            np.testing.assert_array_equal(ours._prev_obs, theirs._prev_obs)
+        assert np.any(got[4:7] != 0), skill  # the main object's position is observed
+        ours.close()
+        theirs.close()
 
 
 @pytest.mark.parametrize("skill", ["push", "pick-place"])

@@ -17,9 +17,12 @@ and that no run directory holds another plan. Rerunning the same study resumes i
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import resource
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -30,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from tvaudit.audit.kinds.base import Seed, Trials
 from tvaudit.audit.plan import AuditPlan, _yaml_line, parse_plan, read_yaml
 from tvaudit.audit.runner import STORE, Audit, report_run
+from tvaudit.audit.sources import resolve_sources
 from tvaudit.bank import BankConfig
 from tvaudit.envs.metaworld import MetaWorldBackend
 from tvaudit.errors import TvauditError
@@ -37,6 +41,7 @@ from tvaudit.files import write_json
 from tvaudit.policies.embedded import PolicyConfig
 from tvaudit.provenance import package_versions
 from tvaudit.report.study import STUDY_JSON, STUDY_SCHEMA, read_study_json, write_study_report
+from tvaudit.rollout.executors import _exit_with
 from tvaudit.rollout.store import ResultsStore
 from tvaudit.stats.tally import tally_row
 from tvaudit.stats.taxonomy import Thresholds
@@ -151,19 +156,60 @@ class Study:
                  "pairs": [{"head": p.head, "suite": p.suite, "run_dir": p.name, "skills": list(p.skills)}
                            for p in self.pairs], "complete": False, "tally": None}
         write_json(study_dir / STUDY_JSON, study)  # claims the directory for this plan (a rerun resumes it)
-        for k, (pair, audit) in enumerate(zip(self.pairs, audits, strict=True), 1):
-            log(f"pair {k}/{len(self.pairs)}: {pair.head} head on {pair.suite} -> {study_dir / pair.name}")
-            t0, c0 = time.perf_counter(), _cpu_s()
-            summary = audit.run()
-            timing[pair.name] = {"wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(_cpu_s() - c0, 1)}
-            rows.append({"head": pair.head, "suite": pair.suite, "run_dir": pair.name, **tally_row(summary)})
+        t0, c0 = time.perf_counter(), _cpu_s()
+        with _Preparation(self.plan, len(self.pairs), log) as prep:
+            for k, (pair, audit) in enumerate(zip(self.pairs, audits, strict=True), 1):
+                prep.wait(k - 1)
+                ready = time.perf_counter()
+                log(f"pair {k}/{len(self.pairs)}: {pair.head} head on {pair.suite} -> {study_dir / pair.name}")
+                summary = audit.run()
+                timing[pair.name] = {"ready_s": round(ready - t0, 1), "audit_wall_s": round(time.perf_counter() - ready, 1)}
+                rows.append({"head": pair.head, "suite": pair.suite, "run_dir": pair.name, **tally_row(summary)})
         study.update(complete=True, tally=rows, run={
-            "executor": executor, "workers": workers, "torch_threads": threads, "timing": timing, "started": started,
+            "executor": executor, "workers": workers, "torch_threads": threads, "timing": timing,
+            "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(_cpu_s() - c0, 1), "started": started,
             "finished": time.time(), "packages": package_versions(),
-            "cpu_s_note": "user + sys of this process and its finished child processes (bank parts, rollout workers)"})
+            "timing_note": "ready_s: seconds from the start until the pair's bank and variants were built (or found); "
+                           "audit_wall_s: its audit's wall time after that (the audits run beside the builds of later "
+                           "pairs); cpu_s: user + sys of the whole study, every process included"})
         write_json(study_dir / STUDY_JSON, study)
         write_study_report(study_dir)
         return study
+
+
+def _prepare(plan: dict[str, Any], k: int) -> list[str]:
+    """Pair k's bank and expert variants, built into the cache (in the preparation process); its log lines."""
+    lines: list[str] = []
+    resolve_sources(parse_study(plan).pairs[k].plan, lines.append)
+    return lines
+
+
+class _Preparation:
+    """Every pair's bank and expert variants, built pair after pair in one spawned process while the audits of the
+    pairs already built roll out. The study is CPU-bound and a bank build leaves a core idle at times (theta_base
+    trains on one process; its last parts finish one by one), which the audits' rollouts, at a lower priority
+    (rollout.executors.ROLLOUT_NICE), take. What is built is what the audit would build itself: the same banks and
+    variants, cached, so the audit finds them."""
+
+    def __init__(self, plan: StudyPlan, n: int, log: Callable[[str], None]):
+        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_exit_with,
+                                         initargs=(os.getpid(),))
+        self._futures = [self._pool.submit(_prepare, plan.model_dump(mode="json"), k) for k in range(n)]
+        self._log = log
+        log(f"building the banks and expert variants of {n} pairs in the background, pair after pair")
+
+    def wait(self, k: int) -> None:
+        for line in self._futures[k].result():  # a failed build raises here, before pair k's audit
+            self._log(line)
+
+    def __enter__(self) -> _Preparation:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is not None:  # a failure or an interrupt: the build under way is stopped (a bank is cached only
+            for process in list(self._pool._processes.values()):  # once complete); no public terminate before 3.14
+                process.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _cpu_s() -> float:

@@ -48,6 +48,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from tvaudit.envs.metaworld import PRETRAIN, MetaWorldBackend
 from tvaudit.errors import TvauditError
+from tvaudit.files import write_json
 from tvaudit.paths import cache_dir
 from tvaudit.policies.embedded import (
     EmbeddedPolicy,
@@ -126,6 +127,17 @@ class BankConfig(BaseModel):
 
     def key(self) -> str:
         return hashlib.sha256(json.dumps({"format": BANK_FORMAT, **self.model_dump(mode="json")}, sort_keys=True).encode()).hexdigest()[:12]
+
+
+# what theta_base depends on (with the pretrain tasks): banks that agree on these share one (`_Builder.base`)
+BASE_FIELDS = ("policy", "init_seed", "seed", "demo_sigma", "pretrain_demos", "batch_size", "sampling", "base_steps",
+               "base_lr")
+
+
+def base_key(cfg: BankConfig, pretrain: list[str]) -> str:
+    fields = cfg.model_dump(mode="json")
+    recipe = {"format": BANK_FORMAT, "pretrain": pretrain, **{f: fields[f] for f in BASE_FIELDS}}
+    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
 
 
 # the quick bank's skills per suite (None: the whole suite) and its theta_base tasks
@@ -315,13 +327,49 @@ class _Builder:
         self.log(f"  {name}: keeps round {best[1]} (its rollouts: worst skill {best[0][0]:.2f}, mean {best[0][1]:.2f})")
 
     def base(self) -> None:
+        """theta_base, or the same theta_base trained by an earlier bank: it depends on the policy, the pretrain
+        tasks and the base recipe only (BASE_FIELDS), not on the suite, so the banks of one head share it."""
         t0 = time.perf_counter()
-        data = self._demos("pretrain", self.pretrain, self.cfg.pretrain_demos)
-        net = init_net(self.cfg.policy, self.cfg.init_seed)
-        self.log(f"theta_base: BC on {len(self.pretrain)} pretrain tasks, {len(data)} samples")
-        self.manifest["loss"]["base"] = train(net, data, self.cfg.base_steps, self.cfg.base_lr, self.cfg.batch_size, self.cfg.seed, self.cfg.sampling)
-        save_checkpoint(net, self.out / "base.safetensors", {"tvaudit.model": "theta_base"})
+        shared = self._shared_base()
+        found = _intact(shared)
+        if found is not None:
+            shutil.copyfile(shared / "base.safetensors", self.out / "base.safetensors")
+            for key in ("demos", "embeddings"):
+                self.manifest[key].update(found[key])
+            self.manifest["loss"]["base"] = found["loss"]
+            self.log(f"theta_base: trained before, for bank {found['bank']} (bases/{shared.name})")
+        else:
+            data = self._demos("pretrain", self.pretrain, self.cfg.pretrain_demos)
+            net = init_net(self.cfg.policy, self.cfg.init_seed)
+            self.log(f"theta_base: BC on {len(self.pretrain)} pretrain tasks, {len(data)} samples")
+            self.manifest["loss"]["base"] = train(net, data, self.cfg.base_steps, self.cfg.base_lr, self.cfg.batch_size, self.cfg.seed, self.cfg.sampling)
+            save_checkpoint(net, self.out / "base.safetensors", {"tvaudit.model": "theta_base"})
+            self._share_base(shared)
+        self.manifest["base_shared"] = shared.name
         self._timed("base", t0)
+
+    def _shared_base(self) -> Path:
+        return self.out.parent / "bases" / f"{self.cfg.policy.head}-{base_key(self.cfg, self.pretrain)}"
+
+    def _share_base(self, shared: Path) -> None:
+        """theta_base into the bases cache (a temporary directory renamed into place), for the next bank of this head."""
+        tmp = shared.with_name(f".{shared.name}.partial-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        try:
+            shutil.copyfile(self.out / "base.safetensors", tmp / "base.safetensors")
+            fields = self.cfg.model_dump(mode="json")
+            write_json(tmp / "manifest.json", {
+                "format": BANK_FORMAT, "bank": bank_dir(self.cfg, self.out.parent).name,
+                "recipe": {f: fields[f] for f in BASE_FIELDS}, "pretrain_skills": self.pretrain,
+                "demos": {k: v for k, v in self.manifest["demos"].items() if k.startswith("pretrain/")},
+                "embeddings": {k: v for k, v in self.manifest["embeddings"].items() if k.startswith("pretrain/")},
+                "loss": self.manifest["loss"]["base"], "versions": package_versions(), "files": _file_hashes(tmp)})
+            if _intact(shared) is None:
+                shutil.rmtree(shared, ignore_errors=True)
+                os.replace(tmp, shared)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def expert_seed(self, skill: str, replicate: int = 0) -> int:
         """The seed of skill's expert (LoRA init, minibatch order, DAgger); replicate r >= 1 is the r-th
@@ -392,7 +440,8 @@ class _Builder:
         with torch_threads(1), part_pool(workers) as pool:
             # every skill's demonstrations on the workers first: theta_base waits for the pretrain tasks' only, and
             # trains while the workers generate the suite's (they are seeded per skill and episode: the same rows)
-            pretrain = self._demos_on(pool, "pretrain", self.pretrain, self.cfg.pretrain_demos)
+            shared = _intact(self._shared_base()) is not None  # theta_base is not trained again, nor its data made
+            pretrain = [] if shared else self._demos_on(pool, "pretrain", self.pretrain, self.cfg.pretrain_demos)
             suite = self._demos_on(pool, self.cfg.suite, self.skills, self.cfg.suite_demos)
             for f in pretrain:
                 f.result()

@@ -47,6 +47,30 @@ SUCCESS = {
 }
 
 
+def observation(sim) -> np.ndarray:
+    """`sim._get_obs()`: Meta-World's frame-stacked observation, recorded as the previous frame as Meta-World does,
+    with the same float64 values. Meta-World builds it by splitting the objects' positions and quaternions into
+    pieces and stacking them again (about 25 us of a 30 us observation); here they are copied into place."""
+    pos, quat = sim._get_pos_objects(), sim._get_quat_objects()
+    n = len(pos) // 3
+    if len(pos) != 3 * n or len(quat) != 4 * n:  # Meta-World asserts the first and zips the pieces: its own code
+        return sim._get_obs()
+    curr = np.zeros(4 + sim._obs_obj_max_len)
+    curr[0:3] = sim.get_endeff_pos()
+    gap = np.linalg.norm(sim.data.body("rightclaw").xpos - sim.data.body("leftclaw").xpos)
+    curr[3] = np.clip(gap / 0.1, 0.0, 1.0)
+    for k in range(n):  # object k: its position, then its quaternion
+        curr[4 + 7 * k:7 + 7 * k] = pos[3 * k:3 * k + 3]
+        curr[7 + 7 * k:11 + 7 * k] = quat[4 * k:4 * k + 4]
+    goal = sim._get_pos_goal()
+    obs = np.empty(2 * len(curr) + len(goal))
+    obs[:len(curr)] = curr
+    obs[len(curr):2 * len(curr)] = sim._prev_obs
+    obs[2 * len(curr):] = 0.0 if sim._partially_observable else goal
+    sim._prev_obs = curr
+    return obs
+
+
 def step_success(sim, skill: str, action: np.ndarray) -> tuple[np.ndarray, bool]:
     """One step of `sim` (a Meta-World env of `skill`): the observation and whether the skill succeeds.
 
@@ -70,6 +94,6 @@ def step_success(sim, skill: str, action: np.ndarray) -> tuple[np.ndarray, bool]
         return sim._last_stable_obs, False
     mujoco.mj_forward(sim.model, sim.data)
     space = sim.sawyer_observation_space
-    obs = np.clip(sim._get_obs(), a_max=space.high, a_min=space.low, dtype=np.float64)
+    obs = np.clip(observation(sim), a_max=space.high, a_min=space.low, dtype=np.float64)
     sim._last_stable_obs = obs
     return obs.copy(), bool(test(sim, obs))
