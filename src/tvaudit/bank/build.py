@@ -16,7 +16,8 @@ Built by behaviour cloning as in the paper (MergeVLA recipe, miniature):
   keeps the weights of its best-measured round.
 
 The demonstrations of every skill are generated on worker processes first (theta_base trains in the
-driver once the pretrain tasks' are cached, beside the suite's). After theta_base, the experts and the
+driver once the pretrain tasks' are cached, beside the suite's; a bank whose head already has a theta_base of
+the same recipe copies it from `bases/`). After theta_base, the experts and the
 multitask goal are independent parts, trained on the same workers (one torch thread each, seeded
 apart), so a bank is the same for any number of workers.
 

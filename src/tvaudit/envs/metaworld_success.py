@@ -5,7 +5,8 @@ Hamacher products): a quarter to two fifths of a step's time, for a number the a
 Success in Meta-World v3 (reward version v2) is one distance against one threshold, so for the
 evaluated skills `step_success` does the state update of `SawyerXYZEnv.step` and that one test.
 Tests compare it with stock `step` (observation and info["success"] at every step of noisy
-scripted episodes, every skill in `SUCCESS`); other skills take stock `step`.
+scripted episodes, every skill in `SUCCESS`); other skills take stock `step`. Its observation is
+`observation`, Meta-World's own values without Meta-World's array splitting and stacking (tested on every skill).
 """
 
 from __future__ import annotations
