@@ -135,9 +135,13 @@ BASE_FIELDS = ("policy", "init_seed", "seed", "demo_sigma", "pretrain_demos", "b
                "base_lr")
 
 
-def base_key(cfg: BankConfig, pretrain: list[str]) -> str:
+def base_recipe(cfg: BankConfig) -> dict:
     fields = cfg.model_dump(mode="json")
-    recipe = {"format": BANK_FORMAT, "pretrain": pretrain, **{f: fields[f] for f in BASE_FIELDS}}
+    return {f: fields[f] for f in BASE_FIELDS}
+
+
+def base_key(cfg: BankConfig, pretrain: list[str]) -> str:
+    recipe = {"format": BANK_FORMAT, "pretrain": pretrain, **base_recipe(cfg)}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -327,12 +331,12 @@ class _Builder:
         self.manifest["dagger_selected"][name] = best[1]
         self.log(f"  {name}: keeps round {best[1]} (its rollouts: worst skill {best[0][0]:.2f}, mean {best[0][1]:.2f})")
 
-    def base(self) -> None:
-        """theta_base, or the same theta_base trained by an earlier bank: it depends on the policy, the pretrain
-        tasks and the base recipe only (BASE_FIELDS), not on the suite, so the banks of one head share it."""
+    def base(self, found: dict | None) -> None:
+        """theta_base, or the same theta_base trained by an earlier bank (`found`: the manifest of its intact
+        `_shared_base()`): it depends on the policy, the pretrain tasks and the base recipe only (BASE_FIELDS), not
+        on the suite, so the banks of one head share it."""
         t0 = time.perf_counter()
         shared = self._shared_base()
-        found = _intact(shared)
         if found is not None:
             shutil.copyfile(shared / "base.safetensors", self.out / "base.safetensors")
             for key in ("demos", "embeddings"):
@@ -359,10 +363,9 @@ class _Builder:
         tmp.mkdir(parents=True)
         try:
             shutil.copyfile(self.out / "base.safetensors", tmp / "base.safetensors")
-            fields = self.cfg.model_dump(mode="json")
             write_json(tmp / "manifest.json", {
                 "format": BANK_FORMAT, "bank": bank_dir(self.cfg, self.out.parent).name,
-                "recipe": {f: fields[f] for f in BASE_FIELDS}, "pretrain_skills": self.pretrain,
+                "recipe": base_recipe(self.cfg), "pretrain_skills": self.pretrain,
                 "demos": {k: v for k, v in self.manifest["demos"].items() if k.startswith("pretrain/")},
                 "embeddings": {k: v for k, v in self.manifest["embeddings"].items() if k.startswith("pretrain/")},
                 "loss": self.manifest["loss"]["base"], "versions": package_versions(), "files": _file_hashes(tmp)})
@@ -441,12 +444,12 @@ class _Builder:
         with torch_threads(1), part_pool(workers) as pool:
             # every skill's demonstrations on the workers first: theta_base waits for the pretrain tasks' only, and
             # trains while the workers generate the suite's (they are seeded per skill and episode: the same rows)
-            shared = _intact(self._shared_base()) is not None  # theta_base is not trained again, nor its data made
-            pretrain = [] if shared else self._demos_on(pool, "pretrain", self.pretrain, self.cfg.pretrain_demos)
+            shared = _intact(self._shared_base())  # found: theta_base is not trained again, nor its data made
+            pretrain = [] if shared is not None else self._demos_on(pool, "pretrain", self.pretrain, self.cfg.pretrain_demos)
             suite = self._demos_on(pool, self.cfg.suite, self.skills, self.cfg.suite_demos)
             for f in pretrain:
                 f.result()
-            self.base()
+            self.base(shared)
             for sub in ("experts", "dense", "vectors"):
                 (self.out / sub).mkdir()
             for f in suite:
