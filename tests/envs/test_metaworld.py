@@ -258,6 +258,76 @@ def test_both_retargeting_routes_reach_the_fresh_initial_state():
                 assert sim._last_rand_vec is not drawn  # the pool's copy is never handed out
 
 
+# MjData arrays these models never compute (no constraint islands; dense Jacobians, so no sparse structure):
+# arena scratch whose bytes differ between two real resets of one state, so they are not state
+_SCRATCH = ("island", "efc_AR", "efc_JT", "efc_J_colind", "efc_J_rowsuper", "efc_J_rownnz", "efc_J_rowadr")
+
+
+def _sim_state(sim) -> tuple[dict, dict]:
+    """Every MjData array but the scratch; every plain attribute of the env (live views of the data included) and
+    its random generator's state."""
+    from tvaudit.envs.metaworld_reset import BACKEND_ATTRS, _plain
+
+    data = {n: a.copy() for n in dir(sim.data) if not n.startswith("_")
+            and isinstance(a := getattr(sim.data, n, None), np.ndarray) and not any(s in n for s in _SCRATCH)}
+    attrs = copy.deepcopy({k: v for k, v in vars(sim).items() if k not in BACKEND_ATTRS and _plain(v)})
+    return data, {**attrs, "np_random": sim.np_random.bit_generator.state}
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and (a == b or (a != a and b != b))
+
+
+@pytest.mark.slow
+def test_a_reset_put_back_from_its_snapshot_is_a_real_reset():
+    """On every MT50 skill, a pooled sim that ran elsewhere and is reset to init index 7 from the snapshot of an
+    earlier reset there holds what a real reset leaves (every MjData array, every plain attribute of the env) and
+    follows the same episode: observations, success flags, and the state after it, with Meta-World's live views
+    of the data (init_left_pad, some skills' _target_pos) still live."""
+    real, snapshots = MetaWorldBackend(reset_snapshots=0), MetaWorldBackend()
+    suite_of = {s: name for name in real.suites() for s in real.suite(name).names}
+    assert len(suite_of) == 50
+    rng = np.random.default_rng(5)
+    views = set()
+    for skill in sorted(suite_of):
+        for k in (7, 11):  # snapshots of 7 and 11; the sim is left at 11, mid-episode
+            env = snapshots.make_env(suite_of[skill], skill, k)
+            env.reset()
+            for a in rng.uniform(-1, 1, (15, 4)):
+                env.step(a)
+            env.close()
+        ours, ref = snapshots.make_env(suite_of[skill], skill, 7), real.make_env(suite_of[skill], skill, 7)
+        ours.reset()
+        ref.reset()
+        assert ours._sim.data.nisland == 0 and ours._sim.model.opt.jacobian == 0  # what makes _SCRATCH scratch
+        (d1, a1), (d2, a2) = _sim_state(ours._sim), _sim_state(ref._sim)
+        assert _same(d1, d2) and _same(a1, a2), skill
+        for a in rng.uniform(-1, 1, (60, 4)):
+            assert ours.step(a) == ref.step(a)
+            np.testing.assert_array_equal(ours.observe()["state"], ref.observe()["state"], err_msg=skill)
+        (d1, a1), (d2, a2) = _sim_state(ours._sim), _sim_state(ref._sim)
+        assert _same(d1, d2) and _same(a1, a2), skill
+        views |= set(snapshots._resets[skill, 7].views)
+        ours.close()
+        ref.close()
+    assert not real._resets and {"init_left_pad", "_target_pos", "obj_init_pos"} <= views
+
+
+def test_reset_snapshots_are_bounded_least_recently_used_first():
+    small = MetaWorldBackend(reset_snapshots=2)
+    for k in (0, 1, 0, 2):
+        env = small.make_env("mt10", "reach", k)
+        env.reset()
+        env.close()
+    assert list(small._resets) == [("reach", 0), ("reach", 2)]
+
+
 def test_every_evaluated_skill_has_a_success_test():
     assert set(SUCCESS) == set(MT10) | set(BUTTON)
 

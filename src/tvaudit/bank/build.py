@@ -275,7 +275,8 @@ class _Builder:
     def __init__(self, cfg: BankConfig, out: Path, log: Callable[[str], None], base: Path | None = None):
         self.cfg, self.out, self.log = cfg, out, log
         self.base_file = base or out / "base.safetensors"  # a variant (bank.variants) trains from its bank's base
-        self.backend = MetaWorldBackend()
+        # demonstrations and DAgger rounds start each episode at an initial state of its own: no reset repeats
+        self.backend = MetaWorldBackend(reset_snapshots=0)
         self.suite = self.backend.suite(cfg.suite)
         self.skills = list(cfg.skills or self.suite.names)
         self.pretrain = list(cfg.pretrain_skills or PRETRAIN)
@@ -511,7 +512,7 @@ def _build_part(cfg_json: str, out: str, part: str, log: Callable[[str], None] |
 
 def _demo_part(suite: str, skill: str, episodes: int, sigma: float, seed: int) -> None:
     """One skill's demonstrations into the demo cache (in a worker process)."""
-    load_demos(MetaWorldBackend(), suite, skill, episodes, sigma, seed)
+    load_demos(MetaWorldBackend(reset_snapshots=0), suite, skill, episodes, sigma, seed)  # no reset repeats
 
 
 @contextmanager

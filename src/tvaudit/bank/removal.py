@@ -91,7 +91,7 @@ def demo_set(bank: Bank, skills: Sequence[str]) -> tuple[DemoSet, str]:
 @lru_cache(maxsize=16)
 def _demo_set(cfg_json: str, skills: tuple[str, ...], cache: str) -> tuple[DemoSet, str]:
     # memoized: a run looks its jobs up on every planning round
-    backend, cfg = MetaWorldBackend(), BankConfig.model_validate_json(cfg_json)
+    backend, cfg = MetaWorldBackend(reset_snapshots=0), BankConfig.model_validate_json(cfg_json)  # demos: no reset repeats
     suite = backend.suite(cfg.suite)
     parts = []
     for skill in skills:

@@ -16,7 +16,8 @@ compiles each XML once per process and runs all its sims of a skill on one copy 
 runs), so a sim costs its MjData, not a 21 MB model copy; it keeps closed simulators per skill and
 re-targets one to another init index by redrawing its frozen random vector exactly as the
 constructor does, or by setting the vector it drew for that index before, which saves a reset
-(tests check both against fresh construction, bitwise).
+(tests check both against fresh construction, bitwise). A later reset to an initial state puts back
+what its first reset left (envs.metaworld_reset): 0.7 ms instead of 7-8 ms, the same state bit for bit.
 
 The audit is simulator-bound, and Meta-World spends most of a step in Python; the shortcuts in
 `build_sim`, and the step without the shaped reward (`metaworld_success`), give the same trajectories
@@ -32,11 +33,12 @@ import math
 import threading
 import types
 import warnings
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
 
 import numpy as np
 
 from tvaudit.envs.base import ClosedLoopEnv, EnvBackend, Skill, Suite
+from tvaudit.envs.metaworld_reset import ResetSnapshot, capture, restore
 from tvaudit.envs.metaworld_success import step_success
 from tvaudit.envs.render import check_gl
 from tvaudit.errors import TvauditError
@@ -385,7 +387,7 @@ class MetaWorldEnv(ClosedLoopEnv):
         if self._sim is None:
             self._sim = self._backend._acquire(self.skill, self.init_index)
         with self._sim._shared.use(self._sim):
-            obs, _ = self._sim.reset()
+            obs = self._backend._reset(self._sim, self.skill, self.init_index)
         self._obs = np.asarray(obs, dtype=np.float32)
         self._t = 0
 
@@ -446,7 +448,7 @@ class MetaWorldBackend(EnvBackend):
     name = "metaworld"
     stochastic = False  # an init index fixes the whole episode: the seed changes nothing
 
-    def __init__(self, pool_size: int = 256):
+    def __init__(self, pool_size: int = 256, reset_snapshots: int = 512):
         self._suites = {
             name: Suite(name, tuple(_skill(s) for s in skills), max_steps)
             for name, (skills, max_steps) in _SUITE_SKILLS.items()
@@ -457,6 +459,10 @@ class MetaWorldBackend(EnvBackend):
         # (skill, init index) -> its frozen random vector: a re-targeted sim sets it instead of drawing it
         # again, which saves a reset (half of the resets an episode costs)
         self._rand_vecs: dict[tuple[str, int], np.ndarray] = {}
+        # (skill, init index) -> what its first reset left (envs.metaworld_reset), about 0.65 MB each; past
+        # `reset_snapshots` the least recently used is dropped (an audit's worker holds 400 for mt10's 40 indices)
+        self._resets: OrderedDict[tuple[str, int], ResetSnapshot] = OrderedDict()
+        self._max_resets = reset_snapshots
         self._lock = threading.Lock()
 
     def suites(self) -> list[str]:
@@ -497,6 +503,25 @@ class MetaWorldBackend(EnvBackend):
             with self._lock:
                 self._rand_vecs[skill, init_index] = sim._last_rand_vec.copy()
         return sim
+
+    def _reset(self, sim, skill: str, init_index: int) -> np.ndarray:
+        """`sim.reset()` for a sim at `init_index` (the caller holds its model): the first reset of each initial
+        state runs, later ones put its snapshot back."""
+        key = (skill, init_index)
+        with self._lock:
+            snapshot = self._resets.get(key)
+            if snapshot is not None:
+                self._resets.move_to_end(key)
+        if snapshot is not None:
+            return restore(sim, snapshot)
+        obs, _ = sim.reset()
+        snapshot = capture(sim, obs, WRITTEN_MODEL_FIELDS) if self._max_resets > 0 else None
+        if snapshot is not None:
+            with self._lock:
+                self._resets[key] = snapshot
+                while len(self._resets) > self._max_resets:
+                    self._resets.popitem(last=False)
+        return obs
 
     def _release(self, skill: str, sim) -> None:
         with self._lock:
