@@ -2,7 +2,7 @@
 
 A reset with a frozen random vector depends on nothing but the vector (envs.metaworld.retarget_sim): two
 passes of 50 hand-settling steps, about 8 ms, while an audit resets each (skill, init index) once per
-condition, hundreds of times a run. So the backend keeps, per initial state, a `ResetSnapshot` of the first
+condition, tens of times in an audit. So the backend keeps, per initial state, a `ResetSnapshot` of the first
 reset's result: the whole MjData (a copy holds about 0.6 MB), the model arrays Meta-World writes, the env's
 plain Python attributes and its random generator's state. A later reset of that state puts them back; tests
 compare it with a real reset on every MT50 skill, bit for bit, and along the episode that follows.
