@@ -266,10 +266,9 @@ _SCRATCH = ("island", "efc_AR", "efc_JT", "efc_J_colind", "efc_J_rowsuper", "efc
 def _sim_state(sim) -> tuple[dict, dict]:
     """Every MjData array but the scratch; every plain attribute of the env (live views of the data included) and
     its random generator's state."""
-    from tvaudit.envs.metaworld_reset import BACKEND_ATTRS, _plain
+    from tvaudit.envs.metaworld_reset import BACKEND_ATTRS, _arrays, _plain
 
-    data = {n: a.copy() for n in dir(sim.data) if not n.startswith("_")
-            and isinstance(a := getattr(sim.data, n, None), np.ndarray) and not any(s in n for s in _SCRATCH)}
+    data = {n: a.copy() for n, a in _arrays(sim.data).items() if not any(s in n for s in _SCRATCH)}
     attrs = copy.deepcopy({k: v for k, v in vars(sim).items() if k not in BACKEND_ATTRS and _plain(v)})
     return data, {**attrs, "np_random": sim.np_random.bit_generator.state}
 
