@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import socket
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -80,6 +82,52 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | str) -> Path:
     with atomic_open(path) as fh:
         fh.write(data.encode("utf-8") if isinstance(data, str) else data)
     return path
+
+
+def _partial_prefix(final: Path) -> str:
+    # the host is in the name: a cache on a shared filesystem sees other hosts' builds, whose pids mean nothing here
+    return f".{final.name}.partial-{socket.gethostname()}-"
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+@contextmanager
+def staged_dir(final: str | os.PathLike[str]) -> Iterator[Path]:
+    """A fresh, empty directory beside `final` to build it in, `.<name>.partial-<host>-<pid>`, removed when the
+    block ends (`publish_dir` moves it into place first). Partial directories of `final` left by processes of
+    this host that no longer run (a killed build) are removed first."""
+    final = Path(final)
+    prefix = _partial_prefix(final)
+    tmp = final.with_name(f"{prefix}{os.getpid()}")
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        for old in final.parent.glob(f"{prefix}*"):
+            pid = old.name[len(prefix):]
+            if pid.isdigit() and (int(pid) == os.getpid() or not _running(int(pid))):
+                shutil.rmtree(old, ignore_errors=True)
+        tmp.mkdir()
+    except OSError as e:
+        raise TvauditError(f"cannot create the build directory {tmp} ({e.strerror or e}); set TVAUDIT_CACHE to a "
+                           "writable directory") from e
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def publish_dir(built: Path, final: Path) -> None:
+    """Rename the built directory to `final`, in place of an existing one (damaged, or rebuilt by force)."""
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(built, final)
 
 
 def write_json(path: str | os.PathLike[str], value: Any, *, indent: int | None = 1, sort_keys: bool = False) -> Path:

@@ -49,7 +49,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from tvaudit.envs.metaworld import PRETRAIN, MetaWorldBackend
 from tvaudit.errors import TvauditError
-from tvaudit.files import write_json
+from tvaudit.files import publish_dir, staged_dir, write_json
 from tvaudit.paths import cache_dir
 from tvaudit.policies.embedded import (
     EmbeddedPolicy,
@@ -359,10 +359,7 @@ class _Builder:
 
     def _share_base(self, shared: Path) -> None:
         """theta_base into the bases cache (a temporary directory renamed into place), for the next bank of this head."""
-        tmp = shared.with_name(f".{shared.name}.partial-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        try:
+        with staged_dir(shared) as tmp:
             shutil.copyfile(self.out / "base.safetensors", tmp / "base.safetensors")
             write_json(tmp / "manifest.json", {
                 "format": BANK_FORMAT, "bank": bank_dir(self.cfg, self.out.parent).name,
@@ -370,11 +367,8 @@ class _Builder:
                 "demos": {k: v for k, v in self.manifest["demos"].items() if k.startswith("pretrain/")},
                 "embeddings": {k: v for k, v in self.manifest["embeddings"].items() if k.startswith("pretrain/")},
                 "loss": self.manifest["loss"]["base"], "versions": package_versions(), "files": _file_hashes(tmp)})
-            if _intact(shared) is None:
-                shutil.rmtree(shared, ignore_errors=True)
-                os.replace(tmp, shared)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+            if _intact(shared) is None:  # another bank of this head may have shared it meanwhile
+                publish_dir(tmp, shared)
 
     def expert_seed(self, skill: str, replicate: int = 0) -> int:
         """The seed of skill's expert (LoRA init, minibatch order, DAgger); replicate r >= 1 is the r-th
@@ -564,18 +558,7 @@ def build_bank(suite: str | None = None, head: str | None = None, config: BankCo
     manifest = None if force else _intact(path)
     if manifest is not None:
         return Bank(path, cfg, manifest)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-    except OSError as e:
-        raise TvauditError(f"cannot create the bank directory under {path.parent} ({e}); set TVAUDIT_CACHE to a writable directory") from e
-    try:
+    with staged_dir(path) as tmp:
         manifest = _Builder(cfg, tmp, log or (lambda _m: None)).run(workers)
-        if path.exists():
-            shutil.rmtree(path)  # damaged, or force
-        os.replace(tmp, path)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        publish_dir(tmp, path)
     return Bank(path, cfg, manifest)

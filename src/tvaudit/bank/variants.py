@@ -18,15 +18,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from tvaudit.bank.build import PART_KEYS, Bank, BankConfig, _Builder, _file_hashes, _intact, part_pool, run_parts
 from tvaudit.errors import TvauditError
-from tvaudit.files import write_json
+from tvaudit.files import publish_dir, staged_dir, write_json
 from tvaudit.provenance import package_versions
 from tvaudit.threads import torch_threads
 
@@ -127,26 +127,12 @@ def _train(bank: Bank, todo: list[Variant], workers: int | None, log: Callable[[
     workers = (os.cpu_count() or 1) if workers is None else workers
     if workers < 1:
         raise TvauditError(f"workers must be >= 1 (got {workers})")
-    tmp = {v: variant_dir(bank, v).with_name(f".{variant_dir(bank, v).name}.partial-{os.getpid()}") for v in todo}
-    try:
-        for v, t in tmp.items():
-            t.parent.mkdir(parents=True, exist_ok=True)
-            shutil.rmtree(t, ignore_errors=True)
-            t.mkdir()
-    except OSError as e:
-        raise TvauditError(f"cannot create the variant directories under {bank.root.parent} ({e}); set TVAUDIT_CACHE "
-                           "to a writable directory") from e
-    log(f"expert variants of {bank.root.name}: {', '.join(v.name for v in todo)}")
-    try:
+    with ExitStack() as staged:
+        tmp = {v: staged.enter_context(staged_dir(variant_dir(bank, v))) for v in todo}
+        log(f"expert variants of {bank.root.name}: {', '.join(v.name for v in todo)}")
         jobs = [(str(bank.root), bank.config.model_dump_json(), v.model_dump_json(), str(tmp[v])) for v in todo]
         with part_pool(min(workers, len(jobs))) as pool:
             for result in run_parts(_build_variant, jobs, pool, log):
                 v = Variant.model_validate_json(result["variant"])
-                final = variant_dir(bank, v)
-                if final.exists():
-                    shutil.rmtree(final)  # damaged (an intact one was not rebuilt)
-                os.replace(tmp[v], final)
-    finally:
-        for t in tmp.values():
-            shutil.rmtree(t, ignore_errors=True)
+                publish_dir(tmp[v], variant_dir(bank, v))  # a damaged one in its place (an intact one was not rebuilt)
 
