@@ -1,5 +1,5 @@
 """What every result records about its inputs and software: file hashes, content hashes of
-JSON values, and package versions.
+JSON values, package versions and the kind of CPU.
 
 File hashes are remembered per (resolved path, size, mtime_ns, inode) in a small SQLite table
 under the cache dir: an audit or an alpha sweep written to files would otherwise re-hash the
@@ -83,9 +83,25 @@ def json_sha256(value: Any) -> str:
     return hashlib.sha256(canonical_json(value).encode()).hexdigest()
 
 
+def cpu_kind() -> str:
+    """The processor and the vector instruction set torch computes with, e.g. "AMD EPYC (x86_64, AVX2)". Float
+    results depend on it (ATen's vector kernels and MKL's matrix products differ between instruction sets), so a
+    bank or a run reproduces bit for bit on CPUs of one kind only."""
+    import torch
+
+    model = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            model = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"{model or 'unknown CPU'} ({platform.machine()}, {torch.backends.cpu.get_cpu_capability()})"
+
+
 def package_versions(names: tuple[str, ...] = PACKAGES) -> dict[str, str | None]:
-    """Python's version and each installed package's (None where it is not installed)."""
-    out: dict[str, str | None] = {"python": platform.python_version()}
+    """Python's version, the CPU kind (cpu_kind) and each installed package's version (None where it is not
+    installed)."""
+    out: dict[str, str | None] = {"python": platform.python_version(), "cpu": cpu_kind()}
     for name in names:
         try:
             out[name] = metadata.version(name)
