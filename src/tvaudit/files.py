@@ -125,8 +125,7 @@ def staged_dir(final: str | os.PathLike[str]) -> Iterator[Path]:
 
 def publish_dir(built: Path, final: Path) -> None:
     """Rename the built directory to `final`, in place of an existing one (damaged, or rebuilt by force)."""
-    if final.exists():
-        shutil.rmtree(final)
+    shutil.rmtree(final, ignore_errors=True)  # gone already where another process published meanwhile
     os.replace(built, final)
 
 
