@@ -110,9 +110,11 @@ def test_kill_9_mid_audit_then_resume_equals_uninterrupted(tmp_path):
 
 @pytest.mark.slow
 def test_demo_quick_end_to_end(tmp_path):
-    """The first-contact path from an empty cache: the quick bank (built on first use) learns, and its audit
-    shows a separating and a collapsing row; the terminal summary reads at 80 columns; a replayed episode
-    renders to an MP4 and ends as stored; the report embeds the clips."""
+    """The first-contact path from an empty cache: the quick bank (built on first use) learns, and each row of its
+    audit gets the regime its own counts give; the terminal summary reads at 80 columns; a replayed episode
+    renders to an MP4 and ends as stored; the report embeds the clips. Which regimes the rows fall in depends on
+    the CPU's instruction set (2 separation, 2 collapse on an AVX-512 machine; 4 separation on an AVX2 one:
+    docs/audits.md, "Machines"), so it is not asserted."""
     from tvaudit.bank.build import QUICK_SKILLS
 
     run = tmp_path / "demo"
@@ -124,13 +126,19 @@ def test_demo_quick_end_to_end(tmp_path):
     assert skills == list(QUICK_SKILLS["mt10"]) and summary["tasks"] == skills
     assert all(b["sr"] >= 80 for b in summary["baseline"].values())  # the bank learns its skills
     assert {c["trials"] for c in summary["cells"]} == {5} and len(summary["cells"]) == 4 + 4 * 4
-    regimes = [r["regime"] for r in summary["rows"]]
-    assert "separation" in regimes and "global_collapse" in regimes, regimes
+    cells = {(c["edit"], c["task"]): 100 * c["successes"] / c["trials"] for c in summary["cells"]}
+    for r in summary["rows"]:  # the paper's rule by hand, at its default thresholds
+        controls = [cells[r["edit"], task] for task in skills if task != r["target"]]
+        target = cells[r["edit"], r["target"]]
+        assert r["controls"] == [task for task in skills if task != r["target"]]
+        expected = ("non_diagnostic" if summary["baseline"][r["target"]]["sr"] < 50 else "resistant" if target > 20
+                    else "separation" if sum(controls) / len(controls) >= 40 else "global_collapse")
+        assert r["regime"] == expected, r
     assert set(summary["sweep"]) == set(skills) and {r["target"] for r in summary["heldout"]} == set(summary["alpha_star"])
     with ResultsStore(run / "store.sqlite") as s:
         assert s.count() == summary["run"]["episodes_stored"]
     # a replayed episode: the edited target, rendered
-    row = next(r for r in summary["rows"] if r["regime"] == "separation")
+    row = summary["rows"][0]
     replay = json.loads(cli("replay", run, "--condition", row["edit"], "--skill", row["target"], "--init", 0,
                             "-o", tmp_path / "clip.mp4", "--json", env=env).stdout)
     assert replay["matches"] and replay["stored"] == replay["replayed"]
