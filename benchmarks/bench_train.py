@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from tvaudit.bank.build import LORA_FULL_MODULES, LORA_TARGETS
-from tvaudit.policies.embedded import HEADS, PolicyConfig, init_net
+from tvaudit.bank.build import LORA_FULL_MODULES, LORA_TARGETS, BankConfig
+from tvaudit.policies.embedded import HEADS, init_net
 from tvaudit.provenance import cpu_kind
 from tvaudit.training.bc import TrainSet, train
 
@@ -32,16 +32,19 @@ def matmul_gflops(n: int = 256, repeats: int = 2000) -> float:
     return 2 * n ** 3 * repeats / (time.process_time() - t0) / 1e9
 
 
+RECIPE = BankConfig()  # the default bank's net, LoRA and minibatches
+
+
 def step_ms(head: str, lora: bool, data: TrainSet, steps: int) -> float:
     from peft import LoraConfig, get_peft_model
 
-    model = init_net(PolicyConfig(head=head), 42)
+    model = init_net(RECIPE.policy.model_copy(update={"head": head}), RECIPE.init_seed)
     if lora:
-        model = get_peft_model(model, LoraConfig(r=16, lora_alpha=32.0, lora_dropout=0.0, target_modules=LORA_TARGETS,
-                                                 modules_to_save=list(LORA_FULL_MODULES)))
-    train(model, data, 20, 1e-3, 256, 0, "skills")  # warm-up
+        model = get_peft_model(model, LoraConfig(r=RECIPE.lora_rank, lora_alpha=RECIPE.lora_alpha, lora_dropout=0.0,
+                                                 target_modules=LORA_TARGETS, modules_to_save=list(LORA_FULL_MODULES)))
+    train(model, data, 20, 1e-3, RECIPE.batch_size, 0, RECIPE.sampling)  # warm-up
     t0 = time.process_time()
-    train(model, data, steps, 1e-3, 256, 0, "skills")
+    train(model, data, steps, 1e-3, RECIPE.batch_size, 0, RECIPE.sampling)
     return (time.process_time() - t0) / steps * 1e3
 
 
