@@ -16,7 +16,7 @@ import time
 import numpy as np
 import torch
 
-from tvaudit.bank.build import LORA_FULL_MODULES, LORA_TARGETS, BankConfig
+from tvaudit.bank.build import BankConfig, with_lora
 from tvaudit.policies.embedded import HEADS, init_net
 from tvaudit.provenance import cpu_kind
 from tvaudit.training.bc import TrainSet, train
@@ -36,12 +36,9 @@ RECIPE = BankConfig()  # the default bank's net, LoRA and minibatches
 
 
 def step_ms(head: str, lora: bool, data: TrainSet, steps: int) -> float:
-    from peft import LoraConfig, get_peft_model
-
     model = init_net(RECIPE.policy.model_copy(update={"head": head}), RECIPE.init_seed)
     if lora:
-        model = get_peft_model(model, LoraConfig(r=RECIPE.lora_rank, lora_alpha=RECIPE.lora_alpha, lora_dropout=0.0,
-                                                 target_modules=LORA_TARGETS, modules_to_save=list(LORA_FULL_MODULES)))
+        model = with_lora(model, RECIPE.lora_rank, RECIPE.lora_alpha)
     train(model, data, 20, 1e-3, RECIPE.batch_size, 0, RECIPE.sampling)  # warm-up
     t0 = time.process_time()
     train(model, data, steps, 1e-3, RECIPE.batch_size, 0, RECIPE.sampling)

@@ -42,9 +42,7 @@ def test_row_sampler_is_seeded():
 def test_train_foreach_adamw_gives_the_per_tensor_loops_floats(monkeypatch, head, lora):
     """train() steps AdamW with foreach kernels; the bank's checkpoints were made with torch's per-tensor loop,
     so the two must give bitwise the same weights (fused AdamW, for one, does not)."""
-    from peft import LoraConfig, get_peft_model
-
-    from tvaudit.bank.build import LORA_FULL_MODULES, LORA_TARGETS
+    from tvaudit.bank.build import with_lora
     from tvaudit.policies.embedded import PolicyConfig, init_net
     from tvaudit.threads import torch_threads
     from tvaudit.training import bc
@@ -58,8 +56,7 @@ def test_train_foreach_adamw_gives_the_per_tensor_loops_floats(monkeypatch, head
         net = init_net(PolicyConfig(head=head, width=32, proprio_width=8, head_width=32, bins=256), 42)
         if lora:
             torch.manual_seed(5)
-            net = get_peft_model(net, LoraConfig(r=4, lora_alpha=8.0, lora_dropout=0.0, target_modules=LORA_TARGETS,
-                                                 modules_to_save=list(LORA_FULL_MODULES)))
+            net = with_lora(net, 4, 8.0)
         adamw = torch.optim.AdamW
         with monkeypatch.context() as m, torch_threads(1):
             m.setattr(bc.torch.optim, "AdamW", lambda *a, **k: adamw(*a, **{**k, **adamw_kw}))

@@ -75,6 +75,15 @@ LORA_FULL_MODULES = ["action_head", "proprio_projector"]  # fully trained in eve
 REPLICATE_SEED_STRIDE = 10_000  # expert seeds of training-seed replicates (bank.variants): apart from every bank seed
 
 
+def with_lora(net: torch.nn.Module, rank: int, alpha: float):
+    """net wrapped as an expert fine-tunes it: LoRA of `rank` and `alpha` on LORA_TARGETS, the LORA_FULL_MODULES
+    trained in full. lora_A is drawn from torch's global RNG: seed it first."""
+    from peft import LoraConfig, get_peft_model
+
+    return get_peft_model(net, LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=0.0, target_modules=LORA_TARGETS,
+                                          modules_to_save=list(LORA_FULL_MODULES)))
+
+
 class BankConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -376,16 +385,12 @@ class _Builder:
         return self.cfg.seed + 100 * (self.skills.index(skill) + 1) + REPLICATE_SEED_STRIDE * replicate
 
     def expert(self, skill: str, replicate: int = 0) -> None:
-        from peft import LoraConfig, get_peft_model
-
         t0 = time.perf_counter()
         data = self._demos(self.cfg.suite, [skill], self.cfg.suite_demos)
         net = load_net(self.base_file)
-        lora = LoraConfig(r=self.cfg.lora_rank, lora_alpha=self.cfg.lora_alpha, lora_dropout=0.0,
-                          target_modules=LORA_TARGETS, modules_to_save=list(LORA_FULL_MODULES))
         seed = self.expert_seed(skill, replicate)
         torch.manual_seed(seed)  # PEFT draws lora_A from torch's global RNG: seed it per expert, not per process
-        model = get_peft_model(net, lora)
+        model = with_lora(net, self.cfg.lora_rank, self.cfg.lora_alpha)
         self.log(f"theta_exp[{skill}]: LoRA r={self.cfg.lora_rank} on {len(data)} samples")
         self.manifest["loss"][f"expert/{skill}"] = train(model, data, self.cfg.expert_steps, self.cfg.expert_lr, self.cfg.batch_size, seed, self.cfg.sampling)
         self._with_dagger(f"expert/{skill}", model, data, [skill], self.cfg.expert_dagger_steps, self.cfg.expert_lr, seed)
