@@ -55,6 +55,18 @@ def test_short_help_version_and_usage_names():
     assert run("--version").stdout.strip() == f"tvaudit {__version__}"
 
 
+def test_help_loads_no_heavy_library():
+    # every command would otherwise wait seconds for torch, scipy, statsmodels and matplotlib before it starts
+    code = ("import sys\nfrom tvaudit.cli import main\n"
+            "for args in (['-h'], ['--version'], ['audit', '-h'], ['study', '-h'], ['summarize', '-h'], ['serve', '-h']):\n"
+            "    sys.argv = ['tvaudit', *args]\n"
+            "    try:\n        main()\n    except SystemExit:\n        pass\n"
+            "print(sorted(m for m in ('torch', 'scipy', 'statsmodels', 'matplotlib') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[-1] == "[]"
+
+
 def test_edit_is_a_group():
     out = run("edit", "-h").stdout
     assert "apply" in out and "negate" in out and "--spec" not in out

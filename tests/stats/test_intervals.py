@@ -1,4 +1,6 @@
 import math
+import subprocess
+import sys
 
 import pytest
 
@@ -29,3 +31,17 @@ def test_paper_anchor_values():
     lo, hi = wilson_interval(17, 20)
     assert (round(lo), round(hi)) == (64, 95)
     assert success_rate(19, 20) == 95.0
+
+
+def test_the_package_names_load_on_use_and_only_those():
+    code = ("import sys, tvaudit.stats as st\n"
+            "before = 'statsmodels' in sys.modules\n"
+            "from tvaudit.stats import Thresholds\n"
+            "light = 'statsmodels' in sys.modules\n"
+            "from tvaudit.stats import wilson_interval\n"
+            "print(before, light, 'statsmodels' in sys.modules, wilson_interval(0, 20)[1] > 16)\n"
+            "try:\n    from tvaudit.stats import wilson\nexcept ImportError as e:\n    print(e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True).stdout
+    lines = out.splitlines()
+    assert lines[0] == "False False True True"
+    assert lines[1].startswith("cannot import name 'wilson' from 'tvaudit.stats'")

@@ -11,8 +11,7 @@ from rich.console import Console
 from tvaudit.cli.help import SERVE
 from tvaudit.errors import TvauditError
 from tvaudit.policies.allowed_paths import AllowedDirs
-from tvaudit.policies.protocol import TOKEN_ENV
-from tvaudit.policies.server import DEFAULT_MAX_BATCH
+from tvaudit.policies.protocol import DEFAULT_MAX_BATCH, TOKEN_ENV
 
 FAMILIES = ("embedded", "mergevla", "openvla-oft", "lerobot")
 

@@ -16,8 +16,7 @@ from tvaudit.cli.terminal import print_summary
 from tvaudit.errors import TvauditError
 from tvaudit.files import check_output, write_atomic
 from tvaudit.provenance import file_sha256, package_versions
-from tvaudit.report import tables, write_report
-from tvaudit.stats import Thresholds, read_cells, summarize, write_cells
+from tvaudit.stats.taxonomy import Thresholds
 
 
 def summarize_cmd(
@@ -38,6 +37,9 @@ def summarize_cmd(
     force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
 ) -> None:
     """Compute intervals, retention, selectivity, regimes and paired tests from a counts table."""
+    from tvaudit.report import tables, write_report  # here, not at start-up: matplotlib, scipy, statsmodels
+    from tvaudit.stats import read_cells, summarize, write_cells
+
     to_stdout = json_out == Path("-")
     outputs = [p for p in (None if to_stdout else json_out, markdown) if p is not None]
     if report_dir is not None:

@@ -30,6 +30,7 @@ PROTOCOL_VERSION = 2  # 2: per-episode seeds (/reset) and slots (/infer), token,
 CONTENT_TYPE = "application/msgpack"
 TOKEN_ENV = "TVAUDIT_SERVE_TOKEN"
 SEED_LIMIT = 2**63  # seeds are ints in [0, 2**63): every RNG the policies seed takes them
+DEFAULT_MAX_BATCH = 256  # most rows a server takes in one /infer
 _ND = "__ndarray__"
 
 

@@ -47,6 +47,7 @@ from tvaudit.policies.allowed_paths import AllowedDirs
 from tvaudit.policies.base import EditablePolicy, Policy
 from tvaudit.policies.protocol import (
     CONTENT_TYPE,
+    DEFAULT_MAX_BATCH,
     PROTOCOL_VERSION,
     TOKEN_ENV,
     ArraySpec,
@@ -62,7 +63,6 @@ from tvaudit.policies.protocol import (
 
 logger = logging.getLogger(__name__)
 MIB = 1 << 20
-DEFAULT_MAX_BATCH = 256
 
 
 class Refused(TvauditError):

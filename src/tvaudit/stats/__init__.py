@@ -1,25 +1,40 @@
 """Statistics over cells (x successes out of n trials): intervals, retention,
 selectivity, the regime taxonomy and paired row tests. Pure functions; the only
-I/O is the counts-table reader/writer in `cells`."""
+I/O is the counts-table reader/writer in `cells`.
 
-from tvaudit.stats.cells import BASELINE, Cell, read_cells, validate_cells, write_cells
-from tvaudit.stats.intervals import success_rate, wilson_interval
-from tvaudit.stats.schema import Summary
-from tvaudit.stats.summary import summarize
-from tvaudit.stats.taxonomy import REGIME, REGIMES, Regime, Thresholds
+The names below load their module on first use (PEP 562): the CLI reads the
+thresholds' defaults at start-up and should not pay for scipy and statsmodels
+then."""
 
-__all__ = [
-    "BASELINE",
-    "Cell",
-    "REGIME",
-    "REGIMES",
-    "Regime",
-    "Summary",
-    "Thresholds",
-    "read_cells",
-    "success_rate",
-    "summarize",
-    "validate_cells",
-    "wilson_interval",
-    "write_cells",
-]
+from __future__ import annotations
+
+import importlib
+
+_HOME = {
+    "BASELINE": "cells",
+    "Cell": "cells",
+    "read_cells": "cells",
+    "validate_cells": "cells",
+    "write_cells": "cells",
+    "success_rate": "intervals",
+    "wilson_interval": "intervals",
+    "Summary": "schema",
+    "summarize": "summary",
+    "REGIME": "taxonomy",
+    "REGIMES": "taxonomy",
+    "Regime": "taxonomy",
+    "Thresholds": "taxonomy",
+}
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str):
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_HOME))
