@@ -13,9 +13,11 @@ from __future__ import annotations
 import argparse
 import time
 
+import tvaudit  # noqa: F401  pins the instruction level (tvaudit.isa) before numpy and torch load
 import numpy as np
 import torch
 
+from tvaudit import isa
 from tvaudit.bank.build import BankConfig, with_lora
 from tvaudit.policies.embedded import HEADS, init_net
 from tvaudit.provenance import cpu_kind
@@ -56,7 +58,7 @@ def main() -> None:
               rng.uniform(-1, 1, (2000, 4)).astype(np.float32)) for i in range(10)]
     data = TrainSet.build(prompts, parts)
     gflops = matmul_gflops()
-    print(f"{cpu_kind()}: 256^3 float32 matmul {gflops:.1f} GFLOP/s (CPU time, 1 thread)")
+    print(f"{cpu_kind()}, level {isa.level()}: 256^3 float32 matmul {gflops:.1f} GFLOP/s (CPU time, 1 thread)")
     print(f"{'head':<10}{'goal (full) ms/step':>22}{'expert (LoRA) ms/step':>24}")
     for head in HEADS:
         print(f"{head:<10}{step_ms(head, False, data, args.steps):>22.1f}{step_ms(head, True, data, args.steps):>24.1f}")

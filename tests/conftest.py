@@ -10,6 +10,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 
+import tvaudit  # noqa: E402,F401  pins the instruction level (tvaudit.isa) before a test module loads torch or numpy
+
 
 @pytest.fixture(scope="session")
 def tiny_bank_cache(tmp_path_factory):

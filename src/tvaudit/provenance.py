@@ -84,9 +84,8 @@ def json_sha256(value: Any) -> str:
 
 
 def cpu_kind() -> str:
-    """The processor and the vector instruction set torch computes with, e.g. "AMD EPYC (x86_64, AVX2)". Float
-    results depend on it (ATen's vector kernels and MKL's matrix products differ between instruction sets), so a
-    bank or a run reproduces bit for bit on CPUs of one kind only."""
+    """The processor and the vector instruction set ATen computes with, e.g. "AMD EPYC (x86_64, AVX2)": under a
+    pinned level (tvaudit.isa) the level's, whatever the CPU's best."""
     import torch
 
     model = platform.processor()
@@ -99,9 +98,12 @@ def cpu_kind() -> str:
 
 
 def package_versions(names: tuple[str, ...] = PACKAGES) -> dict[str, str | None]:
-    """Python's version, the CPU kind (cpu_kind) and each installed package's version (None where it is not
-    installed)."""
-    out: dict[str, str | None] = {"python": platform.python_version(), "cpu": cpu_kind()}
+    """Python's version, the CPU kind (cpu_kind), the instruction level the libraries compute at (`isa`, and MKL's
+    code path: tvaudit.isa) and each installed package's version (None where it is not installed)."""
+    from tvaudit import isa
+
+    out: dict[str, str | None] = {"python": platform.python_version(), "cpu": cpu_kind(), "isa": isa.level(),
+                                  "mkl": isa.mkl_path()}
     for name in names:
         try:
             out[name] = metadata.version(name)

@@ -112,9 +112,8 @@ def test_kill_9_mid_audit_then_resume_equals_uninterrupted(tmp_path):
 def test_demo_quick_end_to_end(tmp_path):
     """The first-contact path from an empty cache: the quick bank (built on first use) learns, and each row of its
     audit gets the regime its own counts give; the terminal summary reads at 80 columns; a replayed episode
-    renders to an MP4 and ends as stored; the report embeds the clips. Which regimes the rows fall in depends on
-    the CPU's instruction set (2 separation, 2 collapse on an AVX-512 machine; 4 separation on an AVX2 one:
-    docs/audits.md, "Machines"), so it is not asserted."""
+    renders to an MP4 and ends as stored; the report embeds the clips; the bank's weights and the counts tables are
+    the committed reference bits of the instruction level (tvaudit.isa)."""
     from tvaudit.bank.build import QUICK_SKILLS
 
     run = tmp_path / "demo"
@@ -152,6 +151,14 @@ def test_demo_quick_end_to_end(tmp_path):
     clips = json.loads((run / "clips" / "clips.json").read_text())
     assert len(clips) == 3 and all(c["matches"] for c in clips)
     assert (run / "index.html").read_text().count("<video") == 3
+    # the reference bits at the run's instruction level (tests/golden/bits.json): the quick bank's weights, the
+    # demo's counts tables
+    from bits import check, sha256, weight_digests
+
+    assert summary["run"]["isa_levels"] == [summary["run"]["packages"]["isa"]]
+    (bank,) = [p for p in (tmp_path / "cache" / "banks").iterdir() if p.name != "bases"]
+    tables = {name: sha256(run / name) for name in ("cells.csv", "sweep.csv", "heldout.csv")}
+    check("quick demo", {**weight_digests(bank), **tables}, summary["run"]["packages"])
 
 
 @pytest.mark.slow

@@ -53,8 +53,11 @@ def test_every_executor_gives_identical_results(tmp_path):
     assert len(local) == 7 * 24
     assert sum(1 for o in local if o[3] is not None) == 7  # the broken env, in every condition
     assert run_with("process", tmp_path, workers=2) == local
+    # the cluster's own environment asks for another instruction level: the actors still compute at the driver's
+    # (the executor sends its level with each actor and refuses workers at another)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", "")}})
+             runtime_env={"env_vars": {"PYTHONPATH": TESTS_DIR + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                                       "ATEN_CPU_CAPABILITY": "default"}})
     try:
         assert run_with("ray", tmp_path, workers=2) == local
     finally:

@@ -23,6 +23,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from tvaudit import isa
 from tvaudit.audit.context import Binder, Context
 from tvaudit.audit.counts import CountsView
 from tvaudit.audit.kinds.base import Planned
@@ -187,6 +188,8 @@ class Audit:
                 store.set_meta("plan", plan.model_dump(mode="json"))
                 store.set_meta("policy_identity", runtime.identity)
                 store.set_meta("suite", suite_meta(runtime.suite))
+                # each instruction level that rolled out any of the store's episodes (a resume may run elsewhere)
+                store.set_meta("isa_levels", sorted({*store.get_meta("isa_levels", []), isa.level()}))
                 phase = ", ".join(dict.fromkeys(p.entry for p in todo))
                 cb = (lambda pr, phase=phase: self.on_progress(phase, pr)) if self.on_progress else None
                 Engine(store, executor, plan.batch_episodes, cb).run(requests(ctx, todo))
@@ -226,6 +229,7 @@ class Audit:
             "workers": self.workers,
             "torch_threads": self.torch_threads,
             "packages": package_versions(),
+            "isa_levels": store.get_meta("isa_levels", []),
             "episodes_stored": store.count(),
             "plan_history": store.get_meta("plan_history", []),  # earlier versions of the plan (--extend)
             "started": started,

@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from tvaudit import __version__
+from tvaudit import __version__, isa
 from tvaudit.cli import audit_cmd, bank_cmd, diagnose_cmd, runs_cmd, serve_cmd, stats_cmd, study_cmd, weights_cmd
 from tvaudit.cli.help import tidy
 from tvaudit.errors import TvauditError, TvauditWarning
@@ -63,6 +63,7 @@ def main() -> None:
         warnings.simplefilter("always", TvauditWarning)
         warnings.showwarning = _show_warning
         try:
+            isa.level()  # a bad TVAUDIT_ISA is one line before any command runs
             command()(prog_name="tvaudit")
         except TvauditError as e:
             _stderr.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False)

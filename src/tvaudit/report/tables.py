@@ -75,7 +75,23 @@ def run_facts(summary: Summary) -> list[tuple[str, str]]:
     version = (run.get("packages") or {}).get("tvaudit")
     if version:
         facts.append(("tvaudit", str(version)))
+    numerics = _numerics(run)
+    if numerics:
+        facts.append(("Numerics", numerics))
     return facts
+
+
+def _numerics(run: dict) -> str | None:
+    """The instruction level(s) the run's episodes were rolled out at (tvaudit.isa); more than one is said plainly."""
+    levels = run.get("isa_levels") or []
+    packages = run.get("packages") or {}
+    if len(levels) > 1:
+        return (f"MIXED instruction levels: {'; '.join(levels)}. Episodes rolled out at different levels are not "
+                f"one machine's bits")
+    level = levels[0] if levels else packages.get("isa")
+    if not level:
+        return None
+    return f"instruction level {level} on {packages.get('cpu', 'an unrecorded CPU')}; MKL: {packages.get('mkl', '?')}"
 
 
 def _policy(plan: dict, run: dict) -> str:

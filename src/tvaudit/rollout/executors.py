@@ -147,6 +147,11 @@ class _RayWorker:
     def run(self, batch: Batch) -> list[EpisodeRecord]:
         return self.worker.run(batch)
 
+    def isa_level(self) -> str:
+        from tvaudit import isa
+
+        return isa.level()
+
 
 class RayExecutor(Executor):
     """Ray actors, one resident policy each; joins a running cluster if ray is already initialized or address is set."""
@@ -163,8 +168,16 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             ray.init(address=address, log_to_driver=False)
         n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        actor = ray.remote(num_cpus=1)(_RayWorker)
+        from tvaudit import isa
+
+        # a cluster's workers do not share the driver's environment: the level's variables go with each actor
+        actor = ray.remote(num_cpus=1, runtime_env={"env_vars": isa.environment()})(_RayWorker)
         self._actors = [actor.remote(runtime) for _ in range(n)]
+        levels = set(ray.get([a.isa_level.remote() for a in self._actors]))
+        if levels != {isa.level()}:
+            self.close()
+            raise TvauditError(f"ray workers compute at instruction level {', '.join(sorted(levels))}, the driver at "
+                               f"{isa.level()}: their episodes would not be the driver's bits (tvaudit.isa)")
 
     def run(self, batches: Sequence[Batch], on_episode: OnEpisode) -> None:
         ray = self._ray
