@@ -23,6 +23,7 @@ from pathlib import Path
 
 PROBE = r'''
 import hashlib, json
+import tvaudit  # first: at TVAUDIT_ISA=native it sets nothing, at a level it pins before numpy and torch load
 import numpy as np
 
 def h(*arrays):

@@ -99,7 +99,8 @@ def pin() -> None:
         else:
             os.environ[var] = value
     for lib, variables in _READERS.items():
-        if lib in sys.modules and any(v in wanted and at_start.get(v) != wanted[v] for v in variables):
+        # a library already loaded read the variables this call set too late (not those the environment had)
+        if lib in sys.modules and any(v in wanted and v not in at_start for v in variables):
             _state["late"].append(lib)
     if _state["late"]:
         libs = " and ".join(_state["late"])
