@@ -13,8 +13,7 @@ import pytest
 
 from bits import check, weight_digests
 
-AVX512_NUMPY = ("X86_V4 AVX512_ICL AVX512_SPR AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX "
-                "AVX512_CNL")
+AVX512_NUMPY = "X86_V4 AVX512_ICL AVX512_SPR"  # numpy 2.4's names of its AVX-512 dispatch targets
 PINNED = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES",
           "OPENBLAS_CORETYPE")
 
@@ -34,8 +33,8 @@ def python(code: str, level: str | None = None, **env: str) -> subprocess.Comple
     base = {k: v for k, v in os.environ.items() if k not in (*PINNED, "TVAUDIT_ISA")}
     if level is not None:
         base["TVAUDIT_ISA"] = level
-    return subprocess.run([sys.executable, "-c", code], env={**base, **env}, capture_output=True, text=True,
-                          timeout=600)
+    return subprocess.run([sys.executable, "-W", "always", "-c", code], env={**base, **env}, capture_output=True,
+                          text=True, timeout=600)
 
 
 REPORT = ("import json, os; import tvaudit.provenance as p; v = p.package_versions(); "
@@ -70,6 +69,15 @@ def test_each_level_sets_its_variables_and_records_itself(level, expected, mkl):
     assert out["isa"] == (level or "avx2")
     if _intel() or "AuthenticAMD" in open("/proc/cpuinfo").read():
         assert out["mkl"] == mkl
+
+
+@needs_v3
+@needs_v3
+def test_numpy_takes_the_level_without_a_warning():
+    out = python("import tvaudit, numpy; m = numpy._core._multiarray_umath; "
+                 "print(sorted(k for k, v in m.__cpu_features__.items() if v and k in m.__cpu_dispatch__))", "avx2")
+    assert out.returncode == 0 and "Warning" not in out.stderr
+    assert "X86_V4" not in out.stdout and "AVX512" not in out.stdout  # at most AVX2's targets, whatever the CPU
 
 
 @needs_v3

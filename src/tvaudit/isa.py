@@ -32,15 +32,28 @@ from tvaudit.errors import TvauditError, TvauditWarning
 
 VARIABLE = "TVAUDIT_ISA"
 DEFAULT = "avx2"
-# numpy's AVX-512 dispatch targets: numpy >= 2.3 groups them as X86_V4 / AVX512_ICL / AVX512_SPR, older numpy names
-# each (names a numpy does not know are ignored, measured on 2.4)
-_NUMPY_AVX512 = ("X86_V4 AVX512_ICL AVX512_SPR AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX "
-                 "AVX512_CNL")
+# numpy's AVX-512 dispatch targets, named as the installed numpy names them (read from its metadata: numpy itself
+# must not load first). numpy 2.4 groups them as X86_V4 / AVX512_ICL / AVX512_SPR; older numpy names each. A name a
+# numpy does not dispatch only costs an ImportWarning (hidden by default; measured on 2.4)
+_NUMPY_AVX512 = {"grouped": "X86_V4 AVX512_ICL AVX512_SPR",
+                 "each": "AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR"}
+
+
+def _numpy_avx512() -> str:
+    from importlib import metadata
+
+    try:
+        major, minor = (int(p) for p in metadata.version("numpy").split(".")[:2])
+    except (metadata.PackageNotFoundError, ValueError):
+        return _NUMPY_AVX512["grouped"]
+    return _NUMPY_AVX512["grouped" if (major, minor) >= (2, 4) else "each"]
+
+
 _AVX2 = {
     "ATEN_CPU_CAPABILITY": "avx2",
     "ONEDNN_MAX_CPU_ISA": "AVX2",
     "DNNL_MAX_CPU_ISA": "AVX2",  # oneDNN's name before v2.x
-    "NPY_DISABLE_CPU_FEATURES": _NUMPY_AVX512,
+    "NPY_DISABLE_CPU_FEATURES": "",  # _numpy_avx512(), filled in by pin()
     "OPENBLAS_CORETYPE": "Haswell",
 }
 # MKL's AVX2 branch exists on Intel CPUs only; elsewhere MKL_CBWR=AVX2 keeps MKL's vendor path but switches on its
@@ -84,6 +97,8 @@ def pin() -> None:
         _state["error"] = f"{VARIABLE}={level!r} is not a level (choose one of: {', '.join(LEVELS)})"
         return
     wanted = dict(LEVELS[level])
+    if "NPY_DISABLE_CPU_FEATURES" in wanted:
+        wanted["NPY_DISABLE_CPU_FEATURES"] = _numpy_avx512()
     if level == "avx2" and _vendor() == "GenuineIntel":
         wanted.update(_INTEL)
     if wanted and platform.machine() not in ("x86_64", "AMD64"):

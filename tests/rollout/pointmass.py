@@ -92,8 +92,9 @@ class GainPolicy(EditablePolicy):
     chunk_size = 1
     instances: list[GainPolicy] = []  # every policy built in this process, for tests of who closes what
 
-    def __init__(self, gains: Sequence[float]):
+    def __init__(self, gains: Sequence[float], nan_when: Sequence[float] | None = None):
         self.gain = torch.nn.Parameter(torch.tensor(list(gains), dtype=torch.float32), requires_grad=False)
+        self.nan_when = nan_when  # (skill k, g): skill k acts NaN (its episodes error) once an edit lowers its gain to g
         self.calls = 0  # batched policy calls, for the lockstep test
         self.closed = False
         GainPolicy.instances.append(self)
@@ -110,6 +111,8 @@ class GainPolicy(EditablePolicy):
         k = torch.tensor([int(s.split()[-1]) for s in instructions])
         with torch.no_grad():
             a = self.gain[k] * torch.tanh(4.0 * (state[:, 1] - state[:, 0]))
+            if self.nan_when is not None:
+                a[(k == int(self.nan_when[0])) & (self.gain[k] <= self.nan_when[1])] = float("nan")
         return a.numpy()[:, None, None]
 
 
@@ -126,7 +129,7 @@ def expected_success(gain: float, k: int, init_index: int, max_steps: int) -> bo
 
 def build_runtime(n_skills: int = 4, gains: Sequence[float] | None = None, max_steps: int = 40,
                   faults: dict[str, str] | None = None, marker_dir: str | None = None, step_sleep: float = 0.0,
-                  goal: str | None = None) -> Runtime:
+                  goal: str | None = None, nan_when: Sequence[float] | None = None) -> Runtime:
     """gains from `gains`, or from a theta_goal checkpoint file `goal` (key head.gain), else all 1."""
     if goal is not None:
         from safetensors.torch import load_file
@@ -135,7 +138,7 @@ def build_runtime(n_skills: int = 4, gains: Sequence[float] | None = None, max_s
     gains = list(gains) if gains is not None else [1.0] * n_skills
     backend = PointMassBackend(n_skills, max_steps, faults, marker_dir, step_sleep)
     identity = "gains:" + ",".join(f"{g:.6f}" for g in gains)
-    return Runtime(backend, backend.suite("line"), GainPolicy(gains), identity)
+    return Runtime(backend, backend.suite("line"), GainPolicy(gains, nan_when), identity)
 
 
 # a minimal in-place edit for the engine's own tests (the audit tests use tvaudit.vectors) ------------

@@ -37,7 +37,7 @@ def test_trials_may_differ_and_columns_may_be_reordered(tmp_path):
         (HEADER + "baseline,,t0,0,0\n", "line 2: trials must be >= 1"),
         (HEADER + "baseline,,t0,1,20\nbaseline,,t0,2,20\n", "line 3: duplicate cell edit='baseline' task='t0'"),
         (HEADER + "baseline,,t0,1,20\nneg,t0,t0,0,20\nneg,t0,t9,0,20\n", "line 4: task 't9' has no baseline cell"),
-        (HEADER + "baseline,,t0,1,20\nbaseline,,t1,1,20\nneg,t1,t0,0,20\n", "line 4: edit 'neg' targets 't1'"),
+        (HEADER + "baseline,,t0,1,20\nneg,t1,t0,0,20\n", "line 3: edit 'neg' targets 't1', which has no baseline cell"),
         (HEADER + "neg,t0,t0,0,20\n", "no `baseline` row"),
         (HEADER + "baseline,t0,t0,20,20\n", "the `baseline` row has no target"),
         (HEADER + "baseline,,t0,1,20\nbaseline,,t1,1,20\nneg,t0,t0,0,20\nneg,t1,t1,0,20\n",

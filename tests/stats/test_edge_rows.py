@@ -3,6 +3,7 @@
 import pytest
 from pydantic import ValidationError
 
+from tvaudit.errors import TvauditWarning
 from tvaudit.stats import Cell, Thresholds, summarize
 from tvaudit.stats.taxonomy import classify
 
@@ -77,6 +78,27 @@ def test_edit_with_only_its_target_cell():
     r = rows_of(s)["neg_a@0.5"]
     assert r["controls"] == [] and r["raw_mean_control"] is None and r["sel"] is None
     assert r["regime"] is None and r["te"] == 100.0
+    assert r["missing_controls"] == ["b"]
+
+
+def test_a_row_missing_a_control_lists_it_and_warns():
+    # control c of neg_a has no cell: its label comes from b alone (100% -> separation), and it says so
+    with pytest.warns(TvauditWarning, match=r"row 'neg_a' has no counted cell for control\(s\) c"):
+        s = summarize(table({"a": (20, 20), "b": (20, 20), "c": (20, 20)},
+                            [("neg_a", "a", {"a": (0, 20), "b": (20, 20)})]), seed=0, n_bootstrap=100).to_json()
+    r = rows_of(s)["neg_a"]
+    assert r["controls"] == ["b"] and r["missing_controls"] == ["c"] and r["excluded_controls"] == []
+    assert r["raw_mean_control"] == 100.0 and r["regime"] == "separation"
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"suppressed": 60, "floor": 50}, r"threshold `suppressed` \(60\) must be below `floor` \(50\)"),
+    ({"suppressed": 45, "separation": 40}, r"threshold `suppressed` \(45\) must be below `separation` \(40\)"),
+    ({"suppressed": 40, "separation": 40}, r"threshold `suppressed` \(40\) must be below `separation` \(40\)"),
+])
+def test_thresholds_must_be_ordered(kw, match):
+    with pytest.raises(ValidationError, match=match):
+        Thresholds(**kw)
 
 
 def test_bad_thresholds():
@@ -84,3 +106,16 @@ def test_bad_thresholds():
         Thresholds(separation=140)
     with pytest.raises(ValidationError, match="threshold `floor` must be a percent"):
         Thresholds(floor=float("nan"))
+
+
+def test_a_row_without_its_target_cell_gets_no_regime_and_names_the_errored_episodes():
+    # every episode of neg_a's target errored: no trial, no cell, no regime (not "suppressed")
+    errored = {("neg_a", "a"): ["init 0 seed 0: RuntimeError: boom", "init 1 seed 0: RuntimeError: boom"]}
+    with pytest.warns(TvauditWarning, match=r"row 'neg_a' has no counted cell for its target a \(every episode "
+                                            r"errored: init 0 seed 0: RuntimeError: boom; init 1 seed 0"):
+        s = summarize(table({"a": (20, 20), "b": (20, 20)}, [("neg_a", "a", {"b": (3, 20)})]), seed=0,
+                      n_bootstrap=100, errored=errored).to_json()
+    r = rows_of(s)["neg_a"]
+    assert r["target"] == "a" and r["target_sr"] is None and r["regime"] is None and r["te"] is None
+    assert r["controls"] == ["b"] and r["raw_mean_control"] == 15.0
+    assert sum(s["regime_counts"].values()) == 0

@@ -105,3 +105,10 @@ def test_missing_or_unreadable_counts_table(app, tmp_path):
         res = invoke(app, path, "--json", tmp_path / "s.json")
         assert isinstance(res.exception, TvauditError) and f"cannot read counts table {path}" in str(res.exception)
     assert not (tmp_path / "s.json").exists()
+
+
+def test_thresholds_out_of_order_are_refused_before_any_output(app, tmp_path):
+    out = tmp_path / "s.json"
+    res = invoke(app, PHASE1, "--json", out, "--suppressed", 60, "--floor", 50)
+    assert isinstance(res.exception, TvauditError) and not out.exists()
+    assert "threshold `suppressed` (60) must be below `floor` (50)" in str(res.exception)

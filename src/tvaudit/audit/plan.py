@@ -12,18 +12,39 @@ errors pydantic finds and for the ones found later against the suite and the sou
 
 from __future__ import annotations
 
+import re
 from functools import cache
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, create_model, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    create_model,
+    field_validator,
+)
 
 from tvaudit.audit.kinds import KINDS, registry_version
-from tvaudit.audit.kinds.base import Entry, Seed, Trials
+from tvaudit.audit.kinds.base import Entry, Seeds, Trials
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
 from tvaudit.errors import TvauditError, closest
 from tvaudit.stats.taxonomy import Thresholds
+
+
+def _one_component(v: str) -> str:
+    # the default run directory is $TVAUDIT_CACHE/runs/<name>: a name must stay one directory inside it
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}", v):
+        raise ValueError(f"a name is one path component of letters, digits, '.', '_' and '-' (starting with a letter "
+                         f"or digit, at most 100), got {v!r}")
+    return v
+
+
+RunName = Annotated[str, AfterValidator(_one_component)]
 
 
 class _Model(BaseModel):
@@ -71,7 +92,7 @@ class _Source(BaseModel):
 
 
 class AuditPlan(_Model):
-    name: str = "audit"
+    name: RunName = "audit"
     backend: str = "metaworld"
     suite: str
     bank: BankSource | None = None
@@ -80,7 +101,7 @@ class AuditPlan(_Model):
     skills: list[str] | None = None  # default: the whole suite, in suite order
     trials: Trials = 20  # per cell, on init indices 0..trials-1 (the selection split)
     heldout_trials: Trials = 20  # on init indices 20..
-    seeds: list[Seed] = Field(default_factory=lambda: [0], min_length=1)
+    seeds: Seeds = Field(default_factory=lambda: [0])
     thresholds: Thresholds = Thresholds()
     batch_episodes: Trials = 100  # envs per lockstep call; smaller batches leave less idle tail per worker
     entries: list[Entry] = Field(min_length=1)
@@ -100,15 +121,6 @@ class AuditPlan(_Model):
         if v > len(HELDOUT_SPLIT):
             raise ValueError(f"at most {len(HELDOUT_SPLIT)} held-out trials fit init indices "
                              f"{HELDOUT_SPLIT.start}-{HELDOUT_SPLIT.stop - 1}")
-        return v
-
-    @field_validator("seeds")
-    @classmethod
-    def _distinct(cls, v: list[int]) -> list[int]:
-        repeated = sorted({s for s in v if v.count(s) > 1})
-        if repeated:
-            raise ValueError(f"seed {repeated[0]} is listed twice; a repeated seed would count the same episodes "
-                             "twice as trials")
         return v
 
     def model_post_init(self, _context: Any) -> None:

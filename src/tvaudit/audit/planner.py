@@ -28,12 +28,12 @@ def plan_round(ctx: Context) -> list[Planned]:
 
 
 def _check_labels(ctx: Context, items: Sequence[Planned]) -> None:
-    ids: dict[str, str] = {}
+    first: dict[str, Planned] = {}
     for p in items:
-        cid = ctx.condition(p).condition_id
-        if ids.setdefault(p.label, cid) != cid:
-            raise TvauditError(f"two different conditions are both labelled {p.label!r}; give one of the entries "
-                               "another label")
+        earlier = first.setdefault(p.label, p)
+        if earlier is not p and ctx.condition(earlier).condition_id != ctx.condition(p).condition_id:
+            raise TvauditError(f"{p.where or p.entry}: two different conditions are both labelled {p.label!r} (the "
+                               f"other: {earlier.where or earlier.entry}); give one of the entries another label")
 
 
 def missing(ctx: Context, items: Sequence[Planned]) -> list[Planned]:

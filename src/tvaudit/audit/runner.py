@@ -30,8 +30,9 @@ from tvaudit.audit.kinds.base import Planned
 from tvaudit.audit.plan import AuditPlan, parse_plan, plan_diff
 from tvaudit.audit.planner import missing, plan_round, requests
 from tvaudit.audit.sources import Sources, resolve_sources
-from tvaudit.audit.writer import report_sections, write_outputs
-from tvaudit.bank.removal import Trainer
+from tvaudit.audit.kinds.matrix import MATRIX_TABLE
+from tvaudit.audit.writer import SUMMARY, build_summary, report_sections, table_cells, write_outputs
+from tvaudit.bank.removal import CachedOnly, Trainer
 from tvaudit.envs.base import Skill, Suite
 from tvaudit.errors import TvauditError, closest
 from tvaudit.provenance import package_versions
@@ -255,8 +256,8 @@ def stored_plan(run_dir: str | Path) -> AuditPlan:
 class AuditRun:
     """A finished (or interrupted) run directory, read back: its plan, counts and decisions.
 
-    Nothing is rolled out and no bank is built; `sweep_points()` and `alpha_star()` give the
-    sweep's decisions from the stored episodes, as the run made them.
+    Nothing is rolled out, trained or built (the plan's bank and trained checkpoints are looked up);
+    `sweep_points()` and `alpha_star()` give the sweep's decisions from the stored episodes, as the run made them.
     """
 
     def __init__(self, context: Context):
@@ -275,7 +276,7 @@ class AuditRun:
         src = resolve_sources(plan, build=False)
         suite = _suite_from_meta(suite)
         skills = list(plan.skills) if plan.skills is not None else list(src.skills or suite.names)
-        return cls(Context(plan, src, suite, tuple(skills), counts, Binder(identity)))
+        return cls(Context(plan, src, suite, tuple(skills), counts, Binder(identity), CachedOnly()))
 
     def sweep_points(self):
         sweep = self.context.entry("sweep")
@@ -289,21 +290,74 @@ class AuditRun:
 def report_run(run_dir: str | Path) -> Path:
     """Rewrite a run directory's report from its tables and summary, with every entry kind's sections.
 
-    A run directory with a store is only reported if the store is intact and its tables were
-    written (an interrupted run must be resumed first); the store is opened read-only.
+    A run directory with a store is only reported once its tables and summary are what the store gives
+    (checked_summary); the store is opened read-only.
     """
     from tvaudit.report import load_summary, write_report
 
     run_dir = Path(run_dir)
-    store_path = run_dir / STORE
-    if store_path.exists():
-        with ResultsStore(store_path, create=False, read_only=True) as store:
-            stored = store.count()
-        if not (run_dir / "cells.csv").exists():
-            raise TvauditError(f"{run_dir} has a store but no cells.csv yet (the run was interrupted); "
-                               f"run `tvaudit resume {run_dir}` first")
-        recorded = (load_summary(run_dir)[0].run or {}).get("episodes_stored")
-        if recorded is not None and recorded != stored:
-            raise TvauditError(f"{run_dir}: summary.json was written from {recorded} episodes but the store holds "
-                               f"{stored}; run `tvaudit resume {run_dir}` to rewrite the outputs from the store")
-    return write_report(run_dir, report_sections(load_summary(run_dir)[0]))
+    summary = checked_summary(run_dir) if (run_dir / STORE).exists() else load_summary(run_dir)[0]
+    return write_report(run_dir, report_sections(summary))
+
+
+def checked_summary(run_dir: Path) -> Summary:
+    """summary.json, each of its counts tables recomputed from the store now (by the writer's own derivation) and
+    compared; the first difference is refused, named. `diagnostics` (computed from checkpoints, not episodes) and
+    `run` (provenance; its plan and episode count are checked) are not recomputed."""
+    from tvaudit.report import load_summary
+
+    with ResultsStore(run_dir / STORE, create=False, read_only=True) as store:
+        stored = store.count()
+    resume = f"`tvaudit resume {run_dir}` rewrites the outputs from the store"
+    if not (run_dir / MATRIX_TABLE).exists():
+        raise TvauditError(f"{run_dir} has a store but no {MATRIX_TABLE} yet (the run was interrupted); {resume}")
+    try:
+        ctx = AuditRun.open(run_dir).context
+    except TvauditError as e:
+        raise TvauditError(f"{run_dir}: its tables cannot be checked against its store ({e})") from None
+    tables = table_cells(ctx)
+    for name, cells in tables.items():
+        _check_table(run_dir / name, cells, resume)
+    summary = load_summary(run_dir)[0]
+    run = summary.run or {}
+    if run.get("plan") != ctx.plan.model_dump(mode="json"):
+        raise TvauditError(f"{run_dir / SUMMARY} was written for another plan than the store's; {resume}")
+    if run.get("episodes_stored") != stored:
+        raise TvauditError(f"{run_dir / SUMMARY} was written from {run.get('episodes_stored')} episodes but the "
+                           f"store holds {stored}; {resume}")
+    expected = build_summary(ctx, tables, plan_round(ctx), run).to_json()
+    written = summary.to_json()
+    for key in sorted((set(expected) | set(written)) - {"run", "diagnostics"}):
+        if expected.get(key) != written.get(key):
+            raise TvauditError(f"{run_dir / SUMMARY}: `{key}`{_first_difference(written.get(key), expected.get(key))}"
+                               f" is not what the store gives; {resume}")
+    return summary
+
+
+def _check_table(path: Path, cells: list, resume: str) -> None:
+    from tvaudit.stats import read_cells
+
+    if not path.exists():
+        raise TvauditError(f"{path} is missing; {resume}")
+    want = {(c.edit, c.task): (c.successes, c.trials) for c in cells}
+    got = {(c.edit, c.task): (c.successes, c.trials) for c in read_cells(path)}
+    for key in [*want, *(k for k in got if k not in want)]:
+        if want.get(key) != got.get(key):
+            file = "no cell" if key not in got else "{}/{}".format(*got[key])
+            truth = "no cell" if key not in want else "{}/{}".format(*want[key])
+            raise TvauditError(f"{path} does not match the store: {key[0]} on {key[1]} is {file} in the file, "
+                               f"{truth} in the store; {resume}")
+
+
+def _first_difference(written: Any, expected: Any) -> str:
+    """' (first at <where>)' for lists and mappings: the first row or key that differs."""
+    if isinstance(written, list) and isinstance(expected, list):
+        for i, (a, b) in enumerate(zip(written, expected)):
+            if a != b:
+                name = a.get("edit") or a.get("label") or a.get("target") if isinstance(a, dict) else None
+                return f" (first at item {i}{f', {name}' if name else ''})"
+        return f" ({len(written)} items, the store gives {len(expected)})"
+    if isinstance(written, dict) and isinstance(expected, dict):
+        key = next((k for k in [*expected, *written] if written.get(k) != expected.get(k)), None)
+        return f" (first at {key!r})" if key is not None else ""
+    return ""

@@ -31,7 +31,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from tvaudit.audit.kinds.base import Seed, Trials
-from tvaudit.audit.plan import AuditPlan, _yaml_line, parse_plan, read_yaml
+from tvaudit.audit.plan import AuditPlan, RunName, _yaml_line, parse_plan, read_yaml
 from tvaudit.audit.runner import STORE, Audit, report_run
 from tvaudit.audit.sources import resolve_sources
 from tvaudit.bank import BankConfig
@@ -64,7 +64,7 @@ def _distinct(v: list[str]) -> list[str]:
 class StudyPlan(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    name: str = Field("study", min_length=1)
+    name: RunName = "study"
     heads: list[str] = Field(default_factory=lambda: ["l1", "discrete", "flow"], min_length=1)
     suites: list[str] = Field(default_factory=lambda: ["mt10", "button"], min_length=1)
     bank: Literal["default", "tiny"] = "default"

@@ -69,7 +69,11 @@ def errored_episodes(ctx: Context, items: list[Planned]) -> list[dict[str, Any]]
 
 
 def build_summary(ctx: Context, tables: dict[str, list[Cell]], items: list[Planned], run: dict[str, Any]) -> Summary:
-    data = summarize(tables[MATRIX_TABLE], thresholds=ctx.thresholds, seed=ctx.plan.seeds[0]).to_json()
+    errored: dict[tuple[str, str], list[str]] = {}
+    for e in errored_episodes(ctx, items):
+        errored.setdefault((e["label"], e["skill"]), []).append(f"init {e['init_index']} seed {e['seed']}: {e['error']}")
+    data = summarize(tables[MATRIX_TABLE], thresholds=ctx.thresholds, seed=ctx.plan.seeds[0],
+                     errored=errored).to_json()
     for entry in ctx.plan.entries:
         _merge(data, entry.summarize(ctx))
     data["errors"] = errored_episodes(ctx, items)

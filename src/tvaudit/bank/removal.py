@@ -231,6 +231,16 @@ def _found(job: Job) -> Found:
     return found
 
 
+class CachedOnly:
+    """The trainer of a run read back: each job's cached checkpoints, or None (pending); nothing is trained."""
+
+    def results(self, jobs: Sequence[Job]) -> list[Found | None]:
+        return [lookup(j) for j in jobs]
+
+    def wait(self) -> bool:
+        return False
+
+
 class Trainer:
     """Training jobs in the background, so that an audit rolls out what needs no checkpoint while they train.
 

@@ -285,6 +285,10 @@ def reporting_unit_markdown(summary: Summary) -> str:
     if excluded:
         parts += ["", "Controls left out of CR/WCR (zero baseline): "
                   + "; ".join(f"{e}: {', '.join(x)}" for e, x in excluded)]
+    missing = [(r.edit, r.missing_controls) for r in summary.rows if r.missing_controls]
+    if missing:
+        parts += ["", "Controls with no counted cell, left out of every control metric and of the regime: "
+                  + "; ".join(f"{e}: {', '.join(x)}" for e, x in missing)]
     if summary.heldout:
         parts += ["", "## Held-out validation", "", markdown_table(unit_table(summary.heldout, alpha_star))]
     parts += ["", "## Threshold sensitivity (regime counts)", "", markdown_table(sensitivity_table(summary)),

@@ -91,11 +91,9 @@ def validate_cells(cells: Sequence[Cell], source: str = "the counts table") -> l
                 f"{_where(c, k)}: task {c.task!r} has no baseline cell; add a `{BASELINE},,{c.task},x,n` row"
             )
     for edit, (target, at) in targets.items():
-        if target and (edit, target) not in seen:
-            raise TvauditError(
-                f"{at}: edit {edit!r} targets {target!r} but has no cell evaluating {target!r}; "
-                "the target must be among its tasks"
-            )
+        # its target's own cell may be absent (every episode errored: summarize leaves the row unlabelled)
+        if target and target not in baseline_tasks:
+            raise TvauditError(f"{at}: edit {edit!r} targets {target!r}, which has no baseline cell")
     return cells
 
 

@@ -66,6 +66,7 @@ class RowSummary(_Model):
     regime: str | None
     controls: list[str]
     excluded_controls: list[str]
+    missing_controls: list[str] = []  # skills of the baseline with no counted cell in the row: in no control metric
     target_fisher_p: float | None
     target_fisher_q: float | None
 

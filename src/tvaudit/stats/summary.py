@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import warnings
+from collections.abc import Mapping, Sequence
 
+from tvaudit.errors import TvauditWarning
 from tvaudit.stats.cells import Cell, validate_cells
 from tvaudit.stats.inference import benjamini_hochberg, fisher_cells, paired_row_tests
 from tvaudit.stats.intervals import success_rate, wilson_interval
@@ -34,9 +36,11 @@ def _row(edit: str, target: str | None, cells: dict[str, Cell], base: dict[str, 
         "worst_control": ctrl.worst_control, "worst_control_task": ctrl.worst_control_task, "wcr": ctrl.wcr,
         "te": None, "sel": None, "regime": None,
         "controls": list(ctrl.controls), "excluded_controls": list(ctrl.excluded_controls),
+        # a row that targets a skill is measured against every other skill of the baseline
+        "missing_controls": [t for t in tasks if t not in cells and t != target] if target is not None else [],
         "target_fisher_p": None, "target_fisher_q": None,
     }
-    if target is not None:
+    if target is not None and target in cells:  # absent: no trial of the target counted, so no regime
         tc, tb = cells[target], base[target]
         row.update(
             target_sr=sr[target], target_ci=list(wilson_interval(tc.successes, tc.trials)),
@@ -48,6 +52,26 @@ def _row(edit: str, target: str | None, cells: dict[str, Cell], base: dict[str, 
             target_fisher_p=fisher_cells(tb.successes, tb.trials, tc.successes, tc.trials, "greater"),
         )
     return row
+
+
+def _warn_incomplete(rows: list[dict[str, object]], errored: Mapping[tuple[str, str], Sequence[str]]) -> None:
+    """One warning per row labelled from part of its cells, or left unlabelled for want of its target cell."""
+    def why(edit: str, skills: Sequence[str]) -> str:
+        parts = []
+        for t in skills:
+            episodes = errored.get((edit, t))
+            parts.append(f"{t} (every episode errored: {'; '.join(episodes[:3])}{'; ...' if len(episodes) > 3 else ''})"
+                         if episodes else f"{t} (not in the table)")
+        return ", ".join(parts)
+
+    for row in rows:
+        edit, target = row["edit"], row["target"]
+        if target is not None and row["target_sr"] is None:
+            warnings.warn(f"row {edit!r} has no counted cell for its target {why(edit, [target])}: it gets no "
+                          f"regime", TvauditWarning, stacklevel=3)
+        elif row["missing_controls"] and row["controls"]:  # a row with no control at all gets no regime anyway
+            warnings.warn(f"row {edit!r} has no counted cell for control(s) {why(edit, row['missing_controls'])}: "
+                          f"its control metrics and regime are over the other controls", TvauditWarning, stacklevel=3)
 
 
 def _cell(c: Cell, base: Cell) -> dict[str, object]:
@@ -71,12 +95,16 @@ def summarize(
     n_bootstrap: int = 100_000,
     separation_grid: Sequence[float] = (30.0, 35.0, 40.0, 45.0, 50.0),
     suppressed_grid: Sequence[float] = (10.0, 15.0, 20.0, 25.0, 30.0),
+    errored: Mapping[tuple[str, str], Sequence[str]] | None = None,
 ) -> Summary:
     """The summary of a counts table (schema `tvaudit.summary/1`, see docs/reports.md and stats.schema).
 
     One row per non-baseline edit, in order of first appearance; tasks in the
     baseline's order. An edit without a target gets its control metrics over
-    every task it evaluated and null target fields and regime.
+    every task it evaluated and null target fields and regime; so does an edit whose
+    target cell is absent, and a row missing a control leaves it out (`missing_controls`).
+    Both warn, naming the episodes `errored` holds for the cell ((edit, task) -> one text
+    per errored episode), if any.
     """
     cells = validate_cells(cells)
     base = {c.task: c for c in cells if c.is_baseline}
@@ -88,6 +116,7 @@ def summarize(
     rows = [_row(edit, next(iter(ec.values())).target, ec, base, tasks, thresholds) for edit, ec in by_edit.items()]
     for row, q in zip(rows, benjamini_hochberg([r["target_fisher_p"] for r in rows]), strict=True):
         row["target_fisher_q"] = q
+    _warn_incomplete(rows, errored or {})
 
     offdiag = [success_rate(c.successes, c.trials) for c in cells
                if not c.is_baseline and c.target is not None and c.task != c.target]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator, model_validator
 
 SEPARATION = "separation"
 RESISTANT = "resistant"
@@ -32,6 +32,16 @@ class Thresholds(BaseModel):
         if not 0.0 <= v <= 100.0:
             raise ValueError(f"threshold `{info.field_name}` must be a percent in [0, 100], got {v}")
         return v
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Thresholds:
+        # a suppressed target must be able to sit below a diagnosable baseline (else TE 0 reads "suppressed"), and
+        # a separating row's controls must stand above its suppressed target
+        for low, high in (("suppressed", "floor"), ("suppressed", "separation")):
+            if not getattr(self, low) < getattr(self, high):
+                raise ValueError(f"threshold `{low}` ({getattr(self, low):g}) must be below `{high}` "
+                                 f"({getattr(self, high):g})")
+        return self
 
     def as_dict(self) -> dict[str, float]:
         return self.model_dump()

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 if TYPE_CHECKING:
     from tvaudit.audit.context import Context
@@ -31,6 +31,29 @@ if TYPE_CHECKING:
 Trials = Annotated[int, Field(gt=0, strict=True)]
 PositiveAlpha = Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
 Seed = Annotated[int, Field(ge=0, lt=2**63, strict=True)]
+
+
+def listed_once(values: list, what: str) -> list:
+    """`values`, refused (ValueError: a plan error) if one is listed twice."""
+    repeated = sorted({str(v) for v in values if values.count(v) > 1})
+    if repeated:
+        raise ValueError(f"{what} {repeated[0]} is listed twice")
+    return values
+
+
+def _seeds_once(v: list[int]) -> list[int]:
+    return listed_once(v, "seed")  # a repeated seed would count the same episodes twice as trials
+
+
+def _one_line(v: str) -> str:
+    # a label names a row of report.md's tables and a CSV field: one line of printable characters
+    if not v.isprintable() or not v.strip():
+        raise ValueError(f"a label is one line of printable characters, got {v!r}")
+    return v
+
+
+Seeds = Annotated[list[Seed], Field(min_length=1), AfterValidator(_seeds_once)]
+Label = Annotated[str, Field(min_length=1), AfterValidator(_one_line)]
 SkillRef = tuple[tuple[str | int, ...], str]  # (field path inside the entry, skill name)
 
 BASELINE = "baseline"

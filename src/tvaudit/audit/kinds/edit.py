@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import field_validator
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import Planned, ProbeEntry, SkillRef
+from tvaudit.audit.kinds.base import Label, Planned, ProbeEntry, SkillRef
 
 
 def _refs(value: Any, loc: tuple) -> list[SkillRef]:
@@ -23,10 +23,20 @@ def _refs(value: Any, loc: tuple) -> list[SkillRef]:
 @register
 class EditEntry(ProbeEntry):
     kind: Literal["edit"] = "edit"
-    label: str = Field(min_length=1)
+    label: Label
     target: str | None = None
     spec: dict[str, Any]
     evaluate: list[str] | None = None
+
+    @field_validator("spec")
+    @classmethod
+    def _edits_the_plans_goal(cls, spec: dict[str, Any]) -> dict[str, Any]:
+        # the audit applies the spec to its resident theta_goal: a `goal:` of the spec's own would be recorded
+        # as the edit's input without being used
+        if spec.get("goal") is not None:
+            raise ValueError("`goal` names another theta_goal, but an audit edits the plan's own (its "
+                             "`checkpoints:` or bank): remove it from the spec")
+        return spec
 
     def referenced_skills(self) -> list[SkillRef]:
         target = [(("target",), self.target)] if self.target else []

@@ -8,13 +8,13 @@ from typing import Literal
 from pydantic import Field
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import Planned, PositiveAlpha, Seed, TargetProbe, alpha_label
+from tvaudit.audit.kinds.base import Planned, PositiveAlpha, Seeds, TargetProbe, alpha_label
 
 
 @register
 class RandomEntry(TargetProbe):
     kind: Literal["random"] = "random"
-    seeds: list[Seed] = Field(default_factory=lambda: [0], min_length=1)
+    seeds: Seeds = Field(default_factory=lambda: [0])
     alpha: PositiveAlpha = 1.0
     match: Literal["global", "per_tensor"] = "global"
 

@@ -23,13 +23,12 @@ from pydantic import AfterValidator, Field, field_validator
 from scipy.stats import binomtest
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, Trials
+from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, Trials, listed_once
 from tvaudit.audit.kinds.trained import (
     FIRST_SEPARATION_ROW,
     bank,
     counts,
     first_separation_row,
-    listed_once,
     needs_bank,
     negation,
     negation_alpha,

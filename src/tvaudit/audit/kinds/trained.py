@@ -19,7 +19,7 @@ import logging
 from collections.abc import Sequence
 from typing import Any
 
-from tvaudit.audit.kinds.base import Planned
+from tvaudit.audit.kinds.base import Planned, listed_once
 from tvaudit.bank.removal import Found, Job, bank_at, ensure, recipe_steps
 from tvaudit.stats import success_rate, wilson_interval
 from tvaudit.training.removal import TrainRule, get_method, resolved
@@ -27,14 +27,6 @@ from tvaudit.training.removal import TrainRule, get_method, resolved
 log = logging.getLogger("tvaudit.training")
 
 FIRST_SEPARATION_ROW = "the first separation row of the matrix, in suite order"
-
-
-def listed_once(values: list, what: str) -> list:
-    """`values`, refused (ValueError: a plan error) if one is listed twice."""
-    repeated = sorted({str(v) for v in values if values.count(v) > 1})
-    if repeated:
-        raise ValueError(f"{what} {repeated[0]} is listed twice")
-    return values
 
 
 def needs_bank(plan: Any, kind: str) -> None:

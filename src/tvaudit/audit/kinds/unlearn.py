@@ -27,13 +27,13 @@ from tvaudit.audit.kinds.base import (
     SkillRef,
     Trials,
     alpha_label,
+    listed_once,
     named_skills,
 )
 from tvaudit.audit.kinds.trained import (
     FIRST_SEPARATION_ROW,
     counts,
     first_separation_row,
-    listed_once,
     needs_bank,
     negation,
     negation_alpha,
