@@ -14,6 +14,13 @@ from tvaudit.cli.help import AUDIT
 from tvaudit.errors import TvauditError
 from tvaudit.files import check_output
 
+def store_files(run_dir: Path) -> list[Path]:
+    """A run's store and its SQLite companions: never an output."""
+    from tvaudit.audit.runner import STORE
+
+    return [run_dir / f"{STORE}{suffix}" for suffix in ("", "-wal", "-shm", "-journal")]
+
+
 RunDirArg = Annotated[Path, typer.Argument(help="A run directory made by `tvaudit audit` or `tvaudit demo`.")]
 
 
@@ -39,7 +46,7 @@ def replay(
     from tvaudit.audit.replay import ReplayRun, describe
 
     if out is not None:
-        check_output(out, force=force)
+        check_output(out, force=force, inputs=store_files(run_dir))
         if out.suffix.lower() != ".mp4":
             raise TvauditError(f"-o {out}: the video is an MP4; name it *.mp4")
     err = Console(stderr=True)
@@ -71,7 +78,7 @@ def export(
     if fmt not in FORMATS:
         raise TvauditError(f"--format {fmt!r}: choose {' or '.join(FORMATS)}")
     out = out or run_dir / f"episodes.{fmt}"
-    check_output(out, force=force)
+    check_output(out, force=force, inputs=store_files(run_dir))
     n = export_episodes(run_dir, out, fmt)
     Console().print(f"wrote {n} episode records to {out}", highlight=False)
 

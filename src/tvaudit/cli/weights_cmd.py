@@ -10,8 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.cli.help import EDITS
-from tvaudit.errors import TvauditError
-from tvaudit.files import write_json
+from tvaudit.files import check_output, write_json
 
 _console = Console()
 
@@ -52,7 +51,9 @@ def edit_spec_cmd(
 ) -> None:
     """Run the edit an edit spec describes, written as a new checkpoint."""
     from tvaudit.vectors import edit_to_file, load_spec
+    from tvaudit.vectors.writer import check_writable
 
+    check_writable(out, force, inputs=[spec])  # the spec file is an input too (the writer knows its checkpoints)
     path = edit_to_file(load_spec(spec), out, force=force, strict=strict)
     _console.print(f"wrote {path}", highlight=False)
 
@@ -88,14 +89,13 @@ def geometry_cmd(
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the geometry as JSON.")] = None,
     png: Annotated[Optional[Path], typer.Option("--png", help="Write a cosine heatmap.")] = None,
     per_component: Annotated[bool, typer.Option("--per-component", help="Also per component.")] = False,
+    force: Force = False,
 ) -> None:
     """Norms, per-component energy shares and the N x N cosine matrix, in one pass over the vectors."""
     from tvaudit.vectors import cosine_matrix
     from tvaudit.weights import open_checkpoint
 
-    for p in (json_out, png):
-        if p is not None and not p.parent.is_dir():
-            raise TvauditError(f"{p.parent}: output directory does not exist")
+    _check_outputs([json_out, png], force, vectors)
     geo = cosine_matrix([open_checkpoint(v) for v in vectors], per_component=per_component)
     table = Table(title="cosine (all weights)", title_justify="left")
     table.add_column("vector")
@@ -124,11 +124,13 @@ def reversibility_cmd(
     alpha: Annotated[float, typer.Option("--alpha", help="Edit strength (> 0).")] = 1.0,
     dtypes: Annotated[str, typer.Option("--dtypes", help="Precisions to test.")] = "float32,bfloat16",
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the figures as JSON.")] = None,
+    force: Force = False,
 ) -> None:
     """((theta - alpha tau) + alpha tau) vs theta: max abs difference and fraction of changed weights."""
     from tvaudit.vectors import reversibility
     from tvaudit.weights import open_checkpoint
 
+    _check_outputs([json_out], force, [theta, vector])
     res = reversibility(open_checkpoint(theta), open_checkpoint(vector), alpha,
                         tuple(d.strip() for d in dtypes.split(",") if d.strip()))
     table = Table(title=f"round trip (alpha={alpha:g})", title_justify="left")
@@ -140,6 +142,15 @@ def reversibility_cmd(
     if json_out is not None:
         write_json(json_out, res, indent=2)
         _console.print(f"wrote {json_out}", highlight=False)
+
+
+def _check_outputs(outputs: list[Path | None], force: bool, inputs: list[Path]) -> None:
+    """Every output named, refused before any is written: an input (a checkpoint dir's files too), or existing
+    without --force."""
+    files = [f for p in inputs for f in ([*p.rglob("*")] if p.is_dir() else [p])]
+    for out in outputs:
+        if out is not None:
+            check_output(out, force=force, inputs=files)
 
 
 def register(app: typer.Typer) -> None:
