@@ -4,6 +4,7 @@ batch caps, no tracebacks in replies. Every server here listens on loopback."""
 from __future__ import annotations
 
 import http.client
+import json
 import logging
 import time
 
@@ -140,6 +141,12 @@ def dirs(tmp_path):
     (outside / "secret.txt").write_text("x")
     (allowed / "link.safetensors").symlink_to(outside / "tau.safetensors")
     (allowed / "linkdir").symlink_to(outside)
+    # a checkpoint dir inside whose model file links out, and a sharded one whose weight map points out
+    (allowed / "ckpt").mkdir()
+    (allowed / "ckpt" / "model.safetensors").symlink_to(outside / "tau.safetensors")
+    (allowed / "sharded").mkdir()
+    (allowed / "sharded" / "model.safetensors.index.json").write_text(json.dumps(
+        {"metadata": {}, "weight_map": {k: "../../outside/tau.safetensors" for k in tau}}))
     return allowed, outside
 
 
@@ -157,6 +164,10 @@ def test_edits_read_only_under_the_allowed_dirs(dirs):
             "link out": {"op": "negate", "vectors": [str(allowed / "link.safetensors")]},
             "dir link out": {"op": "negate", "vectors": [str(allowed / "linkdir" / "tau.safetensors")]},
             "dot-dot": {"op": "negate", "vectors": [str(allowed / ".." / "outside" / "tau.safetensors")]},
+            "dir with a file linked out": {"op": "negate", "vectors": [str(allowed / "ckpt")]},
+            "shards out": {"op": "negate", "vectors": [str(allowed / "sharded")]},
+            "an index named itself": {"op": "negate",
+                                      "vectors": [str(allowed / "sharded" / "model.safetensors.index.json")]},
             "goal": {"op": "negate", "goal": str(outside), "vectors": [str(allowed / "tau.safetensors")]},
             "base": {"op": "compose", "anchor": "base", "base": str(outside),
                      "vectors": [str(allowed / "tau.safetensors")]},

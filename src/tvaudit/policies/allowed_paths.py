@@ -9,7 +9,8 @@ exists, and nothing outside the allowed directories is opened or listed.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import json
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from tvaudit.errors import TvauditError
@@ -31,11 +32,30 @@ class AllowedDirs:
         self.dirs = tuple(resolved)
 
     def check(self, paths: Iterable[str | Path], where: str) -> None:
-        """Refuse the first path that does not resolve to a place under one of the directories."""
+        """Refuse the first path that does not resolve to a place under one of the directories, or, for a
+        checkpoint directory or a sharded index under them, the first file it holds or names that does not
+        (a model file linked outside, a weight map pointing at `../..`)."""
         for p in paths:
-            try:
-                real = Path(p).resolve()
-            except (OSError, RuntimeError):  # a link loop: refused like any other path outside the rule
-                real = None
-            if real is None or not any(real.is_relative_to(d) for d in self.dirs):
-                raise TvauditError(f"{where}: {p} is refused: {RULE}")
+            for f in self._reads(Path(p), where):
+                if not self._inside(f):
+                    raise TvauditError(f"{where}: {p} is refused: {RULE}")
+
+    def _inside(self, path: Path) -> bool:
+        try:
+            real = path.resolve()
+        except (OSError, RuntimeError):  # a link loop: refused like any other path outside the rule
+            return False
+        return any(real.is_relative_to(d) for d in self.dirs)
+
+    def _reads(self, path: Path, where: str) -> Iterator[Path]:
+        """`path`, then (once it is known to be inside) every file a checkpoint reader may open through it."""
+        yield path
+        files = sorted(path.rglob("*")) if path.is_dir() else [path]
+        for f in files:
+            yield f
+            if f.name.endswith(".index.json") and self._inside(f):
+                try:
+                    shards = set(json.loads(f.read_text()).get("weight_map", {}).values())
+                except (OSError, ValueError, AttributeError):
+                    continue  # the reader refuses it on its own; nothing outside was named
+                yield from (f.parent / str(s) for s in sorted(shards, key=str))
