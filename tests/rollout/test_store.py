@@ -115,3 +115,23 @@ def test_file_hasher_caches_by_size_and_mtime(tmp_path, monkeypatch):
     assert h(d) == expect
     with pytest.raises(TvauditError, match="does not exist"):
         h(tmp_path / "missing.safetensors")
+
+
+def test_a_store_that_cannot_be_created_leaves_nothing_behind(tmp_path, monkeypatch):
+    """The disk fills while the schema is written: one clear error, no store.sqlite without tables left to block
+    the run directory (nor a temporary), and the next run creates the store."""
+    import tvaudit.rollout.store as store_mod
+
+    def full(db):
+        db.execute("CREATE TABLE half (x)")
+        raise sqlite3.OperationalError("database or disk is full")
+
+    path = tmp_path / "run" / "store.sqlite"
+    monkeypatch.setattr(store_mod, "_create_schema", full)
+    with pytest.raises(TvauditError, match=r"store.sqlite: cannot create the results store \(database or disk is "
+                                           r"full\); free some space or choose a writable --run-dir"):
+        ResultsStore(path)
+    assert list((tmp_path / "run").iterdir()) == []
+    monkeypatch.undo()
+    with ResultsStore(path) as s:
+        assert s.count() == 0 and s.get_meta("schema_version") == store_mod.SCHEMA_VERSION

@@ -14,8 +14,10 @@ the next open); only an OS crash can lose the last commits, never corrupt them.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import time
+import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,6 +95,12 @@ class ConditionRow:
     inputs: dict[str, str]  # input path -> sha256
 
 
+def _create_schema(db: sqlite3.Connection) -> None:
+    for stmt in filter(str.strip, _SCHEMA.split(";")):
+        db.execute(stmt)
+    db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+
+
 class ResultsStore:
     """A handle on one store file; cheap to open, safe to open from many processes."""
 
@@ -102,6 +110,8 @@ class ResultsStore:
         self.path = Path(path)
         if not self.path.exists() and (not create or read_only):
             raise TvauditError(f"{self.path}: no results store here (expected a run directory made by `tvaudit audit`)")
+        if not self.path.exists():
+            self._create()
         try:
             if not create or read_only:
                 self._db = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True,
@@ -129,6 +139,32 @@ class ResultsStore:
                 "move it away and rerun, or point --run-dir at a fresh directory"
             ) from e
 
+    def _create(self) -> None:
+        """Initialise a new store under a temporary name and link it into place complete: a full disk or a kill
+        mid-creation leaves no store.sqlite without tables to block the run directory (the temporary goes)."""
+        tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex}.creating")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            db = sqlite3.connect(tmp, isolation_level=None)
+            try:
+                db.execute("PRAGMA journal_mode=WAL")  # kept in the file's header
+                _create_schema(db)
+            finally:
+                db.close()  # the last connection: its WAL is checkpointed into the file and removed
+            try:
+                os.link(tmp, self.path)  # never over a store another process created meanwhile
+            except FileExistsError:
+                pass
+            except OSError:  # a filesystem without hard links
+                if not self.path.exists():
+                    os.replace(tmp, self.path)
+        except (OSError, sqlite3.Error) as e:
+            raise TvauditError(f"{self.path}: cannot create the results store ({e}); free some space or choose a "
+                               f"writable --run-dir") from None
+        finally:
+            for suffix in ("", "-wal", "-shm", "-journal"):
+                Path(f"{tmp}{suffix}").unlink(missing_ok=True)
+
     def _enable_wal(self) -> None:
         # Switching a new file to WAL needs an exclusive lock that SQLite does not wait for (the busy
         # timeout does not apply), so two processes opening one new store race here: retry until the
@@ -154,9 +190,7 @@ class ResultsStore:
         if row is None or row[0] != "ok":
             raise sqlite3.DatabaseError(f"integrity check failed: {row[0] if row else 'no answer'}")
         with self._write():
-            for stmt in filter(str.strip, _SCHEMA.split(";")):
-                self._db.execute(stmt)
-            self._db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+            _create_schema(self._db)
 
     def _check(self) -> None:
         """An intact tvaudit store of this schema (raises sqlite3.DatabaseError otherwise)."""
