@@ -80,3 +80,28 @@ def test_a_new_area_needs_no_edit_here():
     group = tidy(typer.main.get_command(app))
     assert list(group.commands) == ["audit", "diagnose", "study"]  # known panels first, then the area's, then OTHER
     assert group.commands["study"].rich_help_panel == OTHER
+
+
+def test_a_full_disk_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
+    """Any command that meets an OSError (here ENOSPC as `summarize` publishes its JSON) says so in one line,
+    naming the file, instead of a traceback."""
+    import errno
+    import shutil
+    from pathlib import Path
+
+    from tvaudit.cli import main
+
+    cells = tmp_path / "cells.csv"
+    shutil.copy(Path(__file__).parents[1] / "stats" / "data" / "phase1_cells.csv", cells)
+    out = tmp_path / "s.json"
+
+    def full(src, dst):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+
+    monkeypatch.setattr(os, "replace", full)
+    monkeypatch.setattr(sys, "argv", ["tvaudit", "summarize", str(cells), "--json", str(out), "--n-bootstrap", "10"])
+    with pytest.raises(SystemExit) as e:
+        main()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and err == [f"error: {out}: No space left on device"]
+    assert not out.exists()

@@ -91,3 +91,10 @@ def test_binary_file_is_a_clear_error(tmp_path):
     p.write_bytes(HEADER.encode() + b"baseline,,t0,\x93\xff\x00,20\n")
     with pytest.raises(TvauditError, match=r"cells\.csv: not UTF-8 text"):
         read_cells(p)
+
+
+def test_counts_too_large_for_the_exact_tests_are_refused(tmp_path):
+    path = tmp_path / "cells.csv"
+    path.write_text(HEADER + f"baseline,,t0,{2**63},{2**63}\nneg,t0,t0,0,{2**63}\n")
+    with pytest.raises(TvauditError, match=r"line 2: trials must be at most 2\*\*62"):
+        read_cells(path)

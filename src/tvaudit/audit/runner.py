@@ -184,7 +184,11 @@ class Audit:
                     executor = make_executor(self.executor_kind, src.runtime, store_path, self.workers, self.address,
                                              resident=runtime)
                 if store is None:
-                    self.run_dir.mkdir(parents=True, exist_ok=True)
+                    try:
+                        self.run_dir.mkdir(parents=True, exist_ok=True)
+                    except OSError as e:
+                        raise TvauditError(f"--run-dir {self.run_dir}: cannot create it ({e.strerror or e}); choose "
+                                           f"a writable directory") from None
                     store = ResultsStore(store_path)
                 store.set_meta("plan", plan.model_dump(mode="json"))
                 store.set_meta("policy_identity", runtime.identity)

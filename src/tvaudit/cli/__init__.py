@@ -68,3 +68,8 @@ def main() -> None:
         except TvauditError as e:
             _stderr.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False)
             sys.exit(2)
+        except OSError as e:  # the machine, not tvaudit: a full disk, a permission, a vanished file
+            where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
+            _stderr.print(f"[bold red]error:[/] {escape(where or 'a file')}: {escape(e.strerror or str(e))}",
+                          highlight=False)
+            sys.exit(2)

@@ -18,6 +18,7 @@ from tvaudit.errors import TvauditError
 from tvaudit.files import write_atomic
 
 BASELINE = "baseline"
+MAX_TRIALS = 2**62  # scipy's exact tests count in int64
 COLUMNS = ("edit", "target", "task", "successes", "trials")
 
 
@@ -65,6 +66,8 @@ def validate_cells(cells: Sequence[Cell], source: str = "the counts table") -> l
                 raise TvauditError(f"{at}: `{name}` must be an integer, got {value!r}")
         if c.trials < 1:
             raise TvauditError(f"{at}: trials must be >= 1, got {c.trials}")
+        if c.trials > MAX_TRIALS:
+            raise TvauditError(f"{at}: trials must be at most 2**62, got {c.trials}")
         if not 0 <= c.successes <= c.trials:
             raise TvauditError(
                 f"{at}: successes must be between 0 and trials ({c.trials}), got {c.successes}"
