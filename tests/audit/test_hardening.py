@@ -270,3 +270,22 @@ def test_two_entries_with_one_label_name_both_places(tmp_path):
                                            rf"labelled 'x' \(the other: .*plan.yaml:{lines[0]}: `entries.1`\)"):
         Audit(load_plan(path), tmp_path / "run").run()
     assert not (tmp_path / "run").exists()
+
+
+def test_missing_checkpoints_name_the_plan_file_and_line(tmp_path):
+    edit = {"kind": "edit", "label": "x", "target": "s0",
+            "spec": {"op": "negate", "vectors": [str(tmp_path / "nope.safetensors")]}}
+    d = plan_dict(tmp_path, entries=[{"kind": "matrix"}, edit])
+    path = tmp_path / "plan.yaml"
+    path.write_text(yaml.safe_dump(d, sort_keys=False))
+    with pytest.raises(TvauditError, match=r"plan.yaml:\d+: `entries.1.spec`: input checkpoint .*nope.safetensors "
+                                           r"does not exist"):
+        Audit(load_plan(path), tmp_path / "run").run()
+    d = plan_dict(tmp_path, entries=[{"kind": "matrix"}])
+    d["checkpoints"]["goal"] = str(tmp_path / "gone.safetensors")
+    text = yaml.safe_dump(d, sort_keys=False)
+    path.write_text(text)
+    line = next(i for i, t in enumerate(text.splitlines(), 1) if "gone.safetensors" in t)
+    with pytest.raises(TvauditError, match=rf"plan.yaml:{line}: `checkpoints.goal`: checkpoint not found"):
+        Audit(load_plan(path), tmp_path / "run").run()
+    assert not (tmp_path / "run").exists()

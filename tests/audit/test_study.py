@@ -21,10 +21,10 @@ ENTRIES = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 1.0]}, {"kind":
 
 
 def study_file(tmp_path, name="study.yaml", **over):
-    # tiny banks barely succeed: floor 0 lets every row be classified, two episode seeds give the flow head's
-    # noise more episodes to differ in
+    # tiny banks barely succeed: floor 25 (just above `suppressed`, the lowest the taxonomy allows) makes most rows
+    # diagnostic, two episode seeds give the flow head's noise more episodes to differ in
     d = {"name": "tiny", "heads": ["flow"], "suites": ["mt10"], "bank": "tiny", "trials": 6, "heldout_trials": 3,
-         "seeds": [0, 1], "thresholds": {"floor": 0}, "entries": ENTRIES, **over}
+         "seeds": [0, 1], "thresholds": {"floor": 25}, "entries": ENTRIES, **over}
     path = tmp_path / name
     path.write_text(yaml.safe_dump(d, sort_keys=False))
     return path
@@ -124,7 +124,7 @@ def test_tally_is_summarize_of_each_pairs_cells_and_the_study_resumes(tmp_path, 
                                                                                ("flow", "button", "flow-button")]
     for row in study["tally"]:
         run = out / row["run_dir"]
-        cli("summarize", run / "cells.csv", "--json", tmp_path / f"{row['run_dir']}.json", "--floor", "0")
+        cli("summarize", run / "cells.csv", "--json", tmp_path / f"{row['run_dir']}.json", "--floor", "25")
         ref = json.loads((tmp_path / f"{row['run_dir']}.json").read_text())
         assert row["regime_counts"] == ref["regime_counts"] and sum(ref["regime_counts"].values()) == row["rows"]
         assert row["offdiag_mean"] == ref["offdiag_mean"] and row["offdiag_cells"] == ref["offdiag_cells"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from tvaudit.audit.counts import Count, CountsView
@@ -12,6 +13,7 @@ from tvaudit.audit.kinds.base import BASELINE, Entry, Planned
 from tvaudit.audit.plan import AuditPlan
 from tvaudit.audit.sources import Sources
 from tvaudit.envs.base import Suite
+from tvaudit.errors import TvauditError
 from tvaudit.provenance import canonical_json
 from tvaudit.rollout.conditions import Condition, FileHasher, make_condition
 from tvaudit.stats import Cell, Thresholds, success_rate, wilson_interval
@@ -88,7 +90,11 @@ class Context:
     def spec(self, data: dict[str, Any], where: str):
         """An edit spec with `tau:<skill>` -> that skill's task vector, and `base` as a checkpoint path
         (`base:`, `goal:`, a vector) -> theta_base."""
-        return parse_spec(self._resolve_refs(data, where, False), where)
+        spec = parse_spec(self._resolve_refs(data, where, False), where)
+        for path in spec.inputs():
+            if not Path(path).exists():
+                raise TvauditError(f"{where}: input checkpoint {path} does not exist")
+        return spec
 
     def _resolve_refs(self, value: Any, where: str, is_path: bool) -> Any:
         if isinstance(value, str):

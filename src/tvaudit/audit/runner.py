@@ -138,9 +138,10 @@ class Audit:
         plan = self.plan
         started = time.time()
         src = resolve_sources(plan, self.log, self.torch_threads)
-        for p in (src.goal, src.base):
+        for name, p in (("goal", src.goal), ("base", src.base)):
             if p is not None and not Path(p).exists():
-                raise TvauditError(f"checkpoint not found: {p} (check the plan's `checkpoints:`)")
+                where = plan.where("checkpoints", name) if plan.checkpoints is not None else "the plan's bank"
+                raise TvauditError(f"{where}: checkpoint not found: {p}")
         runtime = src.runtime.build()
         skills = validate(plan, src, runtime)
         store_path = self.run_dir / STORE
