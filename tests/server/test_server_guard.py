@@ -217,3 +217,18 @@ def test_batches_above_the_cap_are_refused_before_the_policy_sees_them():
         with pytest.raises(TvauditError, match=r"a /infer request of \d+ bytes exceeds the limit of 4096 bytes"):
             remote.predict(big, ["x"] * 100)
 
+
+
+@pytest.mark.parametrize("array", [
+    {"__ndarray__": True, "dtype": "<f4", "shape": [1, 3]},  # no data
+    {"__ndarray__": True, "dtype": "not-a-dtype", "shape": [1], "data": b"\0" * 4},
+    {"__ndarray__": True, "dtype": "<f4", "shape": "x", "data": b""},
+    {"__ndarray__": True, "dtype": "<f4", "shape": [-1], "data": b""},
+    {"__ndarray__": True, "dtype": "|O", "shape": [1], "data": b"\0" * 8},
+])
+def test_a_malformed_array_is_the_clients_error_not_the_servers(caplog, array):
+    with PolicyServer(TinyPolicy(seed=3)) as s, caplog.at_level(logging.WARNING, "tvaudit.policies.server"):
+        body = message(obs={"state": array}, instructions=INSTR[:1])
+        status, reply = raw(s, "POST", "/infer", {"Content-Length": str(len(body))}, body)
+        assert status == 400 and "malformed array in message" in reply["error"]
+    assert "Traceback" not in caplog.text

@@ -49,9 +49,15 @@ def _default(obj: Any) -> Any:
 def _object_hook(d: dict) -> Any:
     if d.get(_ND) is not True:
         return d
-    dtype = np.dtype(d["dtype"])
-    shape = tuple(int(s) for s in d["shape"])
-    data = d["data"]
+    try:  # a malformed array is the client's error (400), whatever part of it is wrong
+        dtype = np.dtype(d["dtype"])
+        shape = tuple(int(s) for s in d["shape"])
+        data = d["data"]
+        if dtype.hasobject or not isinstance(data, bytes) or any(n < 0 for n in shape):
+            raise ValueError("numeric dtype, non-negative shape and bytes data expected")
+    except (KeyError, TypeError, ValueError) as e:
+        raise TvauditError(f"malformed array in message ({type(e).__name__}: {e}); an array is "
+                           f"{{{_ND}: true, dtype, shape, data}}") from None
     if len(data) != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize:
         raise TvauditError(f"corrupt array in message: {len(data)} bytes for shape {shape} dtype {dtype}")
     # copy: frombuffer over bytes is read-only, and policies may write into their inputs
