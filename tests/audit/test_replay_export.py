@@ -116,3 +116,39 @@ def test_export_cli_refuses_to_overwrite(run, tmp_path):
     assert again.returncode == 2 and "exists" in again.stderr
     cli("export", run, "-o", out, "--force")
     assert len(out.read_text().splitlines()) == len(stored(run)[0])
+
+
+def test_replay_export_and_load_plan_know_the_diagnostic_kinds_in_a_fresh_process(tmp_path):
+    """The demo's plan (its diagnostic entries included) recorded in a store: `export`, `replay` and
+    `load_plan` in a fresh interpreter that imported nothing of the diagnostics see every kind (the registry
+    loads them itself) instead of refusing 'unknown entry kind'."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    from tvaudit.cli.audit_cmd import demo_plan
+    from tvaudit.rollout.store import ResultsStore
+
+    plan = demo_plan(False).model_dump(mode="json")  # the full demo's: the quick one has no diagnostics
+    assert {"alignment", "cka", "energy"} <= {e["kind"] for e in plan["entries"]}
+    run = tmp_path / "run"
+    with ResultsStore(run / "store.sqlite") as store:
+        store.set_meta("plan", plan)
+        store.set_meta("policy_identity", "sha256:goal")
+        store.set_meta("suite", {"name": "mt10", "max_steps": 500, "skills": []})
+    (tmp_path / "plan.yaml").write_text(yaml.safe_dump(plan, sort_keys=False))
+
+    def fresh(code: str, *args) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                              timeout=300)
+
+    main = "from tvaudit.cli import main; main()"
+    out = fresh(main, "export", run, "-o", tmp_path / "episodes.jsonl")
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "episodes.jsonl").read_text() == ""  # no episode stored, none written
+    out = fresh(main, "replay", run, "--condition", "baseline", "--skill", "reach", "--init", 0)
+    assert "unknown entry kind" not in out.stderr and out.returncode == 2
+    out = fresh("import sys; from tvaudit.audit.plan import load_plan; print(len(load_plan(sys.argv[1]).entries))",
+                tmp_path / "plan.yaml")
+    assert out.returncode == 0 and int(out.stdout) == len(plan["entries"])

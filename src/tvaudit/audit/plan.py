@@ -29,7 +29,7 @@ from pydantic import (
     field_validator,
 )
 
-from tvaudit.audit.kinds import KINDS, registry_version
+from tvaudit.audit.kinds import KINDS, load_plugins, registry_version
 from tvaudit.audit.kinds.base import Entry, Seeds, Trials
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
 from tvaudit.errors import TvauditError, closest
@@ -263,6 +263,7 @@ def parse_plan(data: Any, where: str = "<plan>", root: Path | None = None, node:
     if root is not None:
         data = _resolve_paths(data, root)
     try:
+        load_plugins()
         plan = _plan_model(registry_version()).model_validate(data)
     except ValidationError as e:
         raise TvauditError(f"{where}: " + _format_errors(e, where, node)) from None

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from tvaudit.audit.context import Context
-from tvaudit.audit.kinds import KINDS
+from tvaudit.audit.kinds import KINDS, load_plugins
 from tvaudit.audit.kinds.base import Planned
 from tvaudit.audit.kinds.matrix import MATRIX_TABLE
 from tvaudit.files import write_json
@@ -93,4 +93,5 @@ def write_outputs(ctx: Context, run_dir: Path, items: list[Planned], run: dict[s
 
 def report_sections(summary: Summary) -> list:
     """The report sections of every registered entry kind (each reads its own summary section)."""
+    load_plugins()
     return [s for kind in KINDS.values() for s in kind.report_sections(summary)]

@@ -47,7 +47,6 @@ def demo_plan(quick: bool):
     """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out, the
     removal baselines on the first separation row (E1, at N = 2000) and the relearning probe on it, and the
     diagnostics (the quick demo leaves out all but the first three)."""
-    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.plan import parse_plan
 
     entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"},
@@ -199,7 +198,6 @@ def audit(
     = False,
 ) -> None:
     """Run an audit plan; a run directory that already holds this plan is resumed."""
-    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.plan import load_plan
     from tvaudit.paths import cache_dir
 
@@ -216,7 +214,6 @@ def resume(
     as_json: JsonOpt = False,
 ) -> None:
     """Finish an interrupted run: roll out only the episodes its store lacks, then rewrite the outputs."""
-    import tvaudit.diagnostics  # noqa: F401  (registers the diagnostic entry kinds)
     from tvaudit.audit.runner import stored_plan
 
     _run(stored_plan(run_dir), run_dir, executor, workers, address, threads, as_json)
@@ -229,7 +226,6 @@ def report(run_dir: Annotated[Path, typer.Argument(help="A run directory with ce
 
     A study directory's pairs are rewritten too; --clips replays a few episodes of a run.
     """
-    import tvaudit.diagnostics  # noqa: F401  (its entry kinds render the diagnostics sections)
     from tvaudit.audit.runner import report_run
     from tvaudit.audit.study import STUDY_JSON, report_study
     from tvaudit.report import load_summary

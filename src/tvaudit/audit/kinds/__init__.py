@@ -1,8 +1,9 @@
 """The plan's entry kinds: one module each, registered by kind name.
 
 To add an experiment, write one module with an `Entry` subclass decorated with `@register`
-(see kinds/base.py for what it provides) and import it below (or, for a kind of your own,
-call `register` before parsing the plan).
+(see kinds/base.py for what it provides) and import it below; a package above this layer (the
+diagnostics) or outside tvaudit names its module in the `tvaudit.kinds` entry point group instead
+(load_plugins), or a caller registers a kind of its own before parsing the plan.
 """
 
 from __future__ import annotations
@@ -36,6 +37,23 @@ def unregister(kind: str) -> None:
 def registry_version() -> int:
     """Changes whenever the registry does (the plan model is rebuilt then)."""
     return _version
+
+
+_plugins_loaded = False
+
+
+def load_plugins() -> None:
+    """Import, once, every package that registers kinds from outside this one: the entry point group
+    `tvaudit.kinds` (tvaudit's diagnostics, and any installed package's). Every plan parse and every report does
+    this first, so a command or a Python caller sees the same kinds whatever it imported before."""
+    global _plugins_loaded
+    if _plugins_loaded:
+        return
+    _plugins_loaded = True
+    from importlib import metadata
+
+    for ep in metadata.entry_points(group="tvaudit.kinds"):
+        ep.load()
 
 
 # the built-in kinds, in the order plans usually list them
