@@ -42,7 +42,8 @@ out["numpy sums"] = h(np.array([x64.sum(), x32.sum(), np.linalg.norm(x64), x32.m
 a, b = rng.standard_normal((300, 257)), rng.standard_normal((257, 190))
 out["numpy matmul"] = h(a @ b, a.astype(np.float32) @ b.astype(np.float32))
 import scipy.special, scipy.stats
-out["scipy"] = h(scipy.stats.beta.cdf(np.linspace(0, 1, 1001), 3.5, 17.5), scipy.special.erfinv(np.linspace(-.99, .99, 1001)))
+out["scipy"] = h(scipy.stats.beta.cdf(np.linspace(0, 1, 1001), 3.5, 17.5),
+                 scipy.special.erfinv(np.linspace(-.99, .99, 1001)))
 import torch
 torch.set_num_threads(1)
 g = torch.Generator().manual_seed(0)

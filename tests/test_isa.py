@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from bits import check, weight_digests
+from bits import check
 
 AVX512_NUMPY = "X86_V4 AVX512_ICL AVX512_SPR"  # numpy 2.4's names of its AVX-512 dispatch targets
 PINNED = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES",
@@ -117,8 +117,8 @@ def test_a_variable_the_environment_sets_is_kept_and_recorded():
 
 
 def test_a_bad_level_is_one_line_and_exit_2():
-    out = subprocess.run([sys.executable, "-c", "from tvaudit.cli import main; main()", "-h"], capture_output=True, text=True,
-                         env={**os.environ, "TVAUDIT_ISA": "avx9"}, timeout=120)
+    out = subprocess.run([sys.executable, "-c", "from tvaudit.cli import main; main()", "-h"], capture_output=True,
+                         text=True, env={**os.environ, "TVAUDIT_ISA": "avx9"}, timeout=120)
     assert out.returncode == 2 and out.stdout == ""
     assert out.stderr.strip().splitlines() == [
         "error: TVAUDIT_ISA='avx9' is not a level (choose one of: avx2, compatible, native)"]

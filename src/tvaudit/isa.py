@@ -35,8 +35,10 @@ DEFAULT = "avx2"
 # numpy's AVX-512 dispatch targets, named as the installed numpy names them (read from its metadata: numpy itself
 # must not load first). numpy 2.4 groups them as X86_V4 / AVX512_ICL / AVX512_SPR; older numpy names each. A name a
 # numpy does not dispatch only costs an ImportWarning (hidden by default; measured on 2.4)
-_NUMPY_AVX512 = {"grouped": "X86_V4 AVX512_ICL AVX512_SPR",
-                 "each": "AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR"}
+_NUMPY_AVX512 = {
+    "grouped": "X86_V4 AVX512_ICL AVX512_SPR",
+    "each": "AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR",
+}
 
 
 def _numpy_avx512() -> str:
@@ -139,7 +141,8 @@ def level() -> str:
     if _state["late"]:
         return f"{name}, not pinned: {' and '.join(_state['late'])} loaded before tvaudit"
     if _state["kept"]:
-        return f"{name}, with " + ", ".join(f"{k}={v}" for k, v in sorted(_state["kept"].items())) + " from the environment"
+        kept = ", ".join(f"{k}={v}" for k, v in sorted(_state["kept"].items()))
+        return f"{name}, with {kept} from the environment"
     if _state["notes"]:
         return f"{name}, {_state['notes'][0]}"
     return name

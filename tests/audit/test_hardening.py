@@ -11,13 +11,13 @@ import pytest
 import yaml
 
 from audit.test_audit import plan_dict
-from rollout.pointmass import write_goal
 from audit.test_seeds import plan as bits_plan
+from rollout.pointmass import write_goal
 from tvaudit.audit.plan import load_plan, parse_plan
 from tvaudit.audit.runner import Audit, report_run, stored_plan
 from tvaudit.errors import TvauditError, TvauditWarning
-from tvaudit.rollout.store import ResultsStore
 from tvaudit.rollout.lockstep import run_lockstep
+from tvaudit.rollout.store import ResultsStore
 
 
 class _Env:

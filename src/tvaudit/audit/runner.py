@@ -27,10 +27,10 @@ from tvaudit import isa
 from tvaudit.audit.context import Binder, Context
 from tvaudit.audit.counts import CountsView
 from tvaudit.audit.kinds.base import Planned
+from tvaudit.audit.kinds.matrix import MATRIX_TABLE
 from tvaudit.audit.plan import AuditPlan, parse_plan, plan_diff
 from tvaudit.audit.planner import missing, plan_round, requests
 from tvaudit.audit.sources import Sources, resolve_sources
-from tvaudit.audit.kinds.matrix import MATRIX_TABLE
 from tvaudit.audit.writer import SUMMARY, build_summary, report_sections, table_cells, write_outputs
 from tvaudit.bank.removal import CachedOnly, Trainer
 from tvaudit.envs.base import Skill, Suite

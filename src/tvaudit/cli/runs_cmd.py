@@ -14,6 +14,7 @@ from tvaudit.cli.help import AUDIT
 from tvaudit.errors import TvauditError
 from tvaudit.files import check_output
 
+
 def store_files(run_dir: Path) -> list[Path]:
     """A run's store and its SQLite companions: never an output."""
     from tvaudit.audit.runner import STORE

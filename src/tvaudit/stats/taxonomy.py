@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+
 from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator, model_validator
 
 SEPARATION = "separation"

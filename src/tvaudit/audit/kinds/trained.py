@@ -19,7 +19,7 @@ import logging
 from collections.abc import Sequence
 from typing import Any
 
-from tvaudit.audit.kinds.base import Planned, listed_once
+from tvaudit.audit.kinds.base import Planned
 from tvaudit.bank.removal import Found, Job, bank_at, ensure, recipe_steps
 from tvaudit.stats import success_rate, wilson_interval
 from tvaudit.training.removal import TrainRule, get_method, resolved
