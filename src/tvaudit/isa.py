@@ -14,7 +14,7 @@ Levels (TVAUDIT_ISA):
   (measured: an AMD CPU ignores every MKL_CBWR branch but COMPATIBLE), so its matrix products are one set of bits
   per CPU vendor (and MKL_CBWR is set on Intel only: _INTEL).
 - "compatible": "avx2" with MKL's COMPATIBLE branch, the one MKL keeps bitwise across vendors; training steps
-  cost about 3x (BENCHMARKS.md).
+  cost 2.2-3x (BENCHMARKS.md).
 - "native": nothing pinned, each library at the CPU's best (fastest; bits of that CPU kind only).
 
 A variable the environment already sets is left as it is and recorded; a library loaded before this module pins
