@@ -73,18 +73,11 @@ _READERS = {"torch": ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU
 _state: dict = {}
 
 
-def _cpu_flags() -> set[str]:
+def cpuinfo(field: str) -> str:
+    """The first value of `field` in /proc/cpuinfo ("vendor_id", "flags", "model name"), "" where there is none."""
     try:
         with open("/proc/cpuinfo") as fh:
-            return next((set(line.split(":", 1)[1].split()) for line in fh if line.startswith("flags")), set())
-    except OSError:
-        return set()
-
-
-def _vendor() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return next((line.split(":", 1)[1].strip() for line in fh if line.startswith("vendor_id")), "")
+            return next((line.split(":", 1)[1].strip() for line in fh if line.split(":", 1)[0].strip() == field), "")
     except OSError:
         return ""
 
@@ -101,12 +94,12 @@ def pin() -> None:
     wanted = dict(LEVELS[level])
     if "NPY_DISABLE_CPU_FEATURES" in wanted:
         wanted["NPY_DISABLE_CPU_FEATURES"] = _numpy_avx512()
-    if level == "avx2" and _vendor() == "GenuineIntel":
+    if level == "avx2" and cpuinfo("vendor_id") == "GenuineIntel":
         wanted.update(_INTEL)
     if wanted and platform.machine() not in ("x86_64", "AMD64"):
         _state["notes"].append(f"{platform.machine()}: levels pin x86-64 libraries only, nothing pinned")
         wanted = {}
-    elif wanted and not {"avx2", "fma"} <= _cpu_flags():
+    elif wanted and not {"avx2", "fma"} <= set(cpuinfo("flags").split()):
         _state["notes"].append("the CPU lacks AVX2 or FMA: it computes below the level, with other bits")
     _state["pinned"] = wanted
     at_start = dict(os.environ)
@@ -154,5 +147,5 @@ def mkl_path() -> str:
     branch = os.environ.get("MKL_CBWR", "").split(",")[0].upper()
     if branch == "COMPATIBLE":
         return "COMPATIBLE"
-    vendor = _vendor() or "unknown vendor"
+    vendor = cpuinfo("vendor_id") or "unknown vendor"
     return f"Intel {branch or 'native'}" if vendor == "GenuineIntel" else vendor

@@ -88,12 +88,9 @@ def cpu_kind() -> str:
     pinned level (tvaudit.isa) the level's, whatever the CPU's best."""
     import torch
 
-    model = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            model = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), model)
-    except OSError:
-        pass
+    from tvaudit.isa import cpuinfo
+
+    model = cpuinfo("model name") or platform.processor()
     return f"{model or 'unknown CPU'} ({platform.machine()}, {torch.backends.cpu.get_cpu_capability()})"
 
 
