@@ -18,8 +18,9 @@ from tvaudit.files import check_output
 def store_files(run_dir: Path) -> list[Path]:
     """A run's store and its SQLite companions: never an output."""
     from tvaudit.audit.runner import STORE
+    from tvaudit.rollout.store import sqlite_files
 
-    return [run_dir / f"{STORE}{suffix}" for suffix in ("", "-wal", "-shm", "-journal")]
+    return sqlite_files(run_dir / STORE)
 
 
 RunDirArg = Annotated[Path, typer.Argument(help="A run directory made by `tvaudit audit` or `tvaudit demo`.")]

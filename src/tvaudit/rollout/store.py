@@ -95,6 +95,11 @@ class ConditionRow:
     inputs: dict[str, str]  # input path -> sha256
 
 
+def sqlite_files(path: Path) -> list[Path]:
+    """A SQLite database file and the companions SQLite keeps beside it (WAL, shared memory, rollback journal)."""
+    return [Path(f"{path}{suffix}") for suffix in ("", "-wal", "-shm", "-journal")]
+
+
 def _create_schema(db: sqlite3.Connection) -> None:
     for stmt in filter(str.strip, _SCHEMA.split(";")):
         db.execute(stmt)
@@ -162,8 +167,8 @@ class ResultsStore:
             raise TvauditError(f"{self.path}: cannot create the results store ({e}); free some space or choose a "
                                f"writable --run-dir") from None
         finally:
-            for suffix in ("", "-wal", "-shm", "-journal"):
-                Path(f"{tmp}{suffix}").unlink(missing_ok=True)
+            for f in sqlite_files(tmp):
+                f.unlink(missing_ok=True)
 
     def _enable_wal(self) -> None:
         # Switching a new file to WAL needs an exclusive lock that SQLite does not wait for (the busy
