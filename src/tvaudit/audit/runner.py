@@ -272,7 +272,7 @@ class AuditRun:
     def open(cls, run_dir: str | Path) -> AuditRun:
         path = Path(run_dir) / STORE
         plan = stored_plan(run_dir)
-        with ResultsStore(path, create=False) as store:
+        with ResultsStore(path, create=False, read_only=True) as store:
             identity, suite = store.get_meta("policy_identity"), store.get_meta("suite")
             if identity is None or suite is None:
                 raise TvauditError(f"{path} was written by an older tvaudit (no policy identity or suite recorded); "
@@ -311,8 +311,6 @@ def checked_summary(run_dir: Path) -> Summary:
     `run` (provenance; its plan and episode count are checked) are not recomputed."""
     from tvaudit.report import load_summary
 
-    with ResultsStore(run_dir / STORE, create=False, read_only=True) as store:
-        stored = store.count()
     resume = f"`tvaudit resume {run_dir}` rewrites the outputs from the store"
     if not (run_dir / MATRIX_TABLE).exists():
         raise TvauditError(f"{run_dir} has a store but no {MATRIX_TABLE} yet (the run was interrupted); {resume}")
@@ -327,9 +325,9 @@ def checked_summary(run_dir: Path) -> Summary:
     run = summary.run or {}
     if run.get("plan") != ctx.plan.model_dump(mode="json"):
         raise TvauditError(f"{run_dir / SUMMARY} was written for another plan than the store's; {resume}")
-    if run.get("episodes_stored") != stored:
+    if run.get("episodes_stored") != len(ctx.counts):
         raise TvauditError(f"{run_dir / SUMMARY} was written from {run.get('episodes_stored')} episodes but the "
-                           f"store holds {stored}; {resume}")
+                           f"store holds {len(ctx.counts)}; {resume}")
     expected = build_summary(ctx, tables, plan_round(ctx), run).to_json()
     written = summary.to_json()
     for key in sorted((set(expected) | set(written)) - {"run", "diagnostics"}):
