@@ -17,7 +17,8 @@ import warnings
 
 import numpy as np
 
-from tvaudit.envs.metaworld import MT10, MetaWorldBackend
+from tvaudit.envs.metaworld import MetaWorldBackend
+from tvaudit.envs.metaworld_suites import MT10
 from tvaudit.rollout.lockstep import run_lockstep
 from tvaudit.training.demos import ScriptedExpertPolicy
 

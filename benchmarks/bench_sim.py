@@ -18,8 +18,10 @@ import warnings
 
 import numpy as np
 
-from tvaudit.envs.metaworld import MT10, _env_classes, build_sim, scripted_expert
+from tvaudit.envs.metaworld_expert import scripted_expert
+from tvaudit.envs.metaworld_sim import _env_classes, build_sim
 from tvaudit.envs.metaworld_success import step_success
+from tvaudit.envs.metaworld_suites import MT10
 
 
 def actions_for(skill: str, steps: int, seed: int = 0) -> np.ndarray:

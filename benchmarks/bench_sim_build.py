@@ -19,7 +19,9 @@ import warnings
 
 def build(mode: str, per_skill: int) -> dict:
     warnings.simplefilter("ignore")
-    from tvaudit.envs.metaworld import MT10, MetaWorldBackend, build_sim
+    from tvaudit.envs.metaworld import MetaWorldBackend
+    from tvaudit.envs.metaworld_sim import build_sim
+    from tvaudit.envs.metaworld_suites import MT10
 
     backend = MetaWorldBackend()
     for skill in MT10:  # compile every XML first: the batch below copies or shares the compiled models

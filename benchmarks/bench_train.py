@@ -18,7 +18,8 @@ import numpy as np
 import torch
 
 from tvaudit import isa
-from tvaudit.bank.build import BankConfig, with_lora
+from tvaudit.bank.build import with_lora
+from tvaudit.bank.config import BankConfig
 from tvaudit.policies.embedded import HEADS, init_net
 from tvaudit.provenance import cpu_kind
 from tvaudit.training.bc import TrainSet, train

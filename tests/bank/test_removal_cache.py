@@ -11,6 +11,7 @@ import torch
 
 from tvaudit.bank import build as build_mod
 from tvaudit.bank.removal import Job, demo_set, ensure, job_dir, lookup, recipe_steps
+from tvaudit.envs.metaworld import MetaWorldBackend
 from tvaudit.policies.language import InstructionEmbeddings
 from tvaudit.training.removal import RemovalRule
 
@@ -38,7 +39,7 @@ def test_the_retrain_oracle_never_sees_a_row_of_its_target(tiny, tmp_path, monke
     assert set(out["demos"]) == {"mt10/push"}
     assert len(seen) == 1 + tiny.config.dagger_rounds  # the fine-tune and each DAgger round's training
     target_rows = {r.tobytes() for r in demo_set(tiny, ["reach"])[0].obs["state"]}
-    reach = InstructionEmbeddings().get(build_mod.skill_prompts(build_mod.MetaWorldBackend().suite("mt10"), "reach"))
+    reach = InstructionEmbeddings().get(build_mod.skill_prompts(MetaWorldBackend().suite("mt10"), "reach"))
     for data in seen:
         assert data.prompts.shape[0] == 1 and set(data.skill_id.tolist()) == {0}  # one skill: push
         assert not any(np.abs(data.prompts[0].numpy()[:, None] - reach[None]).sum(-1).min(0) == 0)

@@ -6,7 +6,7 @@ from safetensors.torch import load_file
 
 from tvaudit.bank import BankConfig, build_bank
 from tvaudit.bank import variants as variants_mod
-from tvaudit.bank.build import _intact
+from tvaudit.bank.bank import intact
 from tvaudit.bank.variants import Variant, variant_dir, variant_vectors
 from tvaudit.errors import TvauditError
 
@@ -39,7 +39,7 @@ def test_variants_are_retrained_experts_of_the_same_base_and_goal(built):
     bank, vectors, goal, base = built
     assert list(vectors) == ["reach", "reach~seed1", "reach~rank8", "push~seed2"]
     assert vectors["reach"] == bank.vectors["reach"]  # replicate 0 at the bank's rank: the bank's own tau_i
-    assert _intact(bank.root) is not None and bank.goal.read_bytes() == goal and bank.base.read_bytes() == base
+    assert intact(bank.root) is not None and bank.goal.read_bytes() == goal and bank.base.read_bytes() == base
     own = tensors(bank.vectors["reach"])
     for name in ("reach~seed1", "reach~rank8"):
         tau = tensors(vectors[name])
@@ -47,7 +47,7 @@ def test_variants_are_retrained_experts_of_the_same_base_and_goal(built):
     for v in WANTED[1:]:
         root = variant_dir(bank, v)
         m = json.loads((root / "manifest.json").read_text())
-        assert _intact(root) == m and m["variant"] == v.model_dump() and m["bank_key"] == bank.manifest["key"]
+        assert intact(root) == m and m["variant"] == v.model_dump() and m["bank_key"] == bank.manifest["key"]
         index = bank.skills.index(v.skill)
         assert m["expert_seed"] == 100 * (index + 1) + 10_000 * v.replicate  # the bank's seed rule, moved apart
         assert m["demos"] == {f"mt10/{v.skill}": bank.manifest["demos"][f"mt10/{v.skill}"]}  # the bank's demos

@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
-from tvaudit.rollout.lockstep import run_lockstep
-from tvaudit.envs.metaworld import BUTTON, MT10, PRETRAIN, WRITTEN_MODEL_FIELDS, MetaWorldBackend, build_sim
+from tvaudit.envs.metaworld import MetaWorldBackend
+from tvaudit.envs.metaworld_sim import WRITTEN_MODEL_FIELDS, build_sim
 from tvaudit.envs.metaworld_success import SUCCESS, observation, step_success
+from tvaudit.envs.metaworld_suites import BUTTON, MT10, PRETRAIN
 from tvaudit.errors import TvauditError
+from tvaudit.rollout.lockstep import run_lockstep
 from tvaudit.training.demos import ScriptedExpertPolicy
 
 
@@ -112,7 +114,7 @@ def test_meta_world_cap(backend):
 
 
 def _stock(skill, k):
-    from tvaudit.envs.metaworld import _env_classes
+    from tvaudit.envs.metaworld_sim import _env_classes
 
     return _env_classes()[f"{skill}-v3-goal-observable"](seed=k)
 
@@ -146,7 +148,7 @@ def _lockstep_against_stock(skill, indices, steps=80):
     observation, success flag and written model field matched, and the models the backend's sims ran on."""
     from metaworld.policies import ENV_POLICY_MAP
 
-    from tvaudit.envs.metaworld import _env_classes
+    from tvaudit.envs.metaworld_sim import _env_classes
 
     backend, expert, rng = MetaWorldBackend(), ENV_POLICY_MAP[f"{skill}-v3"](), np.random.default_rng(2)
     suite = next(n for n in backend.suites() if skill in backend.suite(n).names)
@@ -177,11 +179,13 @@ def test_sims_on_one_shared_model_step_bitwise_like_stock_in_lockstep(skill, mon
     """A backend's sims of one skill share one compiled model, each with its own written fields swapped in: in a
     lockstep batch at different init indices (and two sims at one index) each follows its stock env exactly."""
     import tvaudit.envs.metaworld as mw
+    import tvaudit.envs.metaworld_sim as mw_sim
 
     same, models = _lockstep_against_stock(skill, (3, 8, 3, 21))
     assert same and len(models) == 1
     # without the swap, the sims run on each other's object and goal positions: the check can fail
     monkeypatch.setattr(mw, "WRITTEN_MODEL_FIELDS", ())
+    monkeypatch.setattr(mw_sim, "WRITTEN_MODEL_FIELDS", ())
     assert not _lockstep_against_stock(skill, (3, 8, 3, 21), steps=5)[0]
 
 
@@ -192,7 +196,7 @@ def test_meta_world_writes_no_model_array_but_the_shared_models_fields():
     (every array and option of mjModel)."""
     import mujoco
 
-    from tvaudit.envs.metaworld import _COMPILED, _env_classes
+    from tvaudit.envs.metaworld_sim import _COMPILED, _env_classes
 
     def saved(model) -> bytes:
         buf = np.empty(mujoco.mj_sizeModel(model), np.uint8)
@@ -408,7 +412,7 @@ def test_reach_experts_aim_the_tcp(backend, suite, skill):
     # expert parks the hand on the goal (TCP ~4.5 cm off a 5 cm ball), ours parks the TCP there
     from metaworld.policies import ENV_POLICY_MAP
 
-    from tvaudit.envs.metaworld import TCP_BELOW_HAND, scripted_expert
+    from tvaudit.envs.metaworld_expert import TCP_BELOW_HAND, scripted_expert
 
     stock, aimed = ENV_POLICY_MAP[f"{skill}-v3"](), scripted_expert(skill)
     for k in (0, 7):
@@ -432,7 +436,7 @@ def test_quat_from_xmat_is_scipys_bitwise():
     # random rotations hit all four branches; the simulated matrices are covered by the bitwise trajectory tests
     from scipy.spatial.transform import Rotation
 
-    from tvaudit.envs.metaworld import quat_from_xmat
+    from tvaudit.envs.metaworld_sim import quat_from_xmat
 
     mats = Rotation.random(4000, random_state=0).as_matrix()
     mats = np.concatenate([mats, np.eye(3)[None], np.diag([1.0, -1, -1])[None], np.diag([-1.0, 1, -1])[None],
@@ -450,7 +454,8 @@ import json, sys
 import numpy as np
 from tvaudit.envs.render import choose_gl
 choose_gl()
-from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
+from tvaudit.envs.metaworld import MetaWorldBackend
+from tvaudit.envs.metaworld_expert import scripted_expert
 from tvaudit.errors import TvauditError
 
 def run(render):

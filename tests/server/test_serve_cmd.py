@@ -98,7 +98,8 @@ def test_embedded_family_is_served_with_its_state_input(tmp_path):
         init_net,
         save_checkpoint,
     )
-    from tvaudit.policies.server import PolicyServer, declared_obs_spec
+    from tvaudit.policies.resident import declared_obs_spec
+    from tvaudit.policies.server import PolicyServer
 
     path = save_checkpoint(init_net(PolicyConfig(width=16, depth=1, proprio_width=8, head_width=16), seed=0),
                            tmp_path / "goal.safetensors")

@@ -91,7 +91,7 @@ def test_token_is_required_and_health_without_it_reveals_nothing(monkeypatch):
         for auth in ({}, {"Authorization": f"Bearer {TOKEN[:-1]}"}, {"Authorization": TOKEN}):
             status, reply = raw(s, "POST", "/reset", {"Content-Length": str(len(body)), **auth}, body)
             assert status == 401 and "missing or wrong token" in reply["error"]
-        assert s.policy.resets == []  # none of them reached the policy
+        assert s.resident.policy.resets == []  # none of them reached the policy
         good = RemotePolicy(s.url, timeout=5, token=TOKEN)
         assert good.health()["metadata"] == {"checkpoint": "/data/ckpt/goal"}
         good.reset([1, 2, 3])
@@ -100,7 +100,7 @@ def test_token_is_required_and_health_without_it_reveals_nothing(monkeypatch):
         np.testing.assert_array_equal(from_env.predict(make_obs(3), INSTR), TinyPolicy(seed=3).predict(make_obs(3), INSTR))
         monkeypatch.delenv(TOKEN_ENV)
         assert claim_server([s.url], timeout=5, token=TOKEN).owner is not None  # served_runtime's path
-        assert s.policy.resets == [[1, 2, 3]]
+        assert s.resident.policy.resets == [[1, 2, 3]]
 
 
 def test_the_claim_is_enforced_on_every_state_changing_request():
@@ -117,7 +117,8 @@ def test_the_claim_is_enforced_on_every_state_changing_request():
                 call()
         status, _ = raw(s, "POST", "/clear_edit", {"Content-Length": str(len(message()))}, message())
         assert status == 409
-        assert s.health()["edit"] is not None and s.policy.resets == [] and len(s.policy.slots) == 0
+        assert s.resident.health()["edit"] is not None
+        assert s.resident.policy.resets == [] and len(s.resident.policy.slots) == 0
         holder.predict(make_obs(3), INSTR)
         assert holder.clear_edit() is True
         time.sleep(0.6)  # the holder went idle past its lease: the claim lapsed
@@ -127,7 +128,7 @@ def test_the_claim_is_enforced_on_every_state_changing_request():
             other.reset([2])
         holder.close()
         other.reset([3])
-        assert s.policy.resets == [[0], [1], [3]]
+        assert s.resident.policy.resets == [[0], [1], [3]]
 
 
 @pytest.fixture
@@ -180,7 +181,7 @@ def test_edits_read_only_under_the_allowed_dirs(dirs):
                 remote.apply_edit(spec)
             errors[case] = str(e.value)
             assert rule in errors[case] and "secret" not in errors[case], case
-        assert s.health()["edit"] is None
+        assert s.resident.health()["edit"] is None
     # an existing and a missing file outside get the same words: the reply tells nothing about existence
     assert errors["outside file"].replace("tau.safetensors", "F") == errors["missing outside"].replace("nope.safetensors", "F")
 
@@ -189,7 +190,7 @@ def test_body_caps_and_malformed_headers_get_a_clear_reply_without_a_traceback(c
     with PolicyServer(TinyPolicy(seed=3), read_timeout=0.5, request_timeout=30) as s, \
             caplog.at_level(logging.WARNING, "tvaudit.policies.server"):
         status, reply = raw(s, "POST", "/infer", {"Content-Length": "1000000000000"})
-        assert status == 413 and f"exceeds this server's limit of {s.max_body} bytes" in reply["error"]
+        assert status == 413 and f"exceeds this server's limit of {s.resident.max_body} bytes" in reply["error"]
         status, reply = raw(s, "POST", "/infer", {"Content-Length": "abc"})
         assert status == 400 and reply["error"] == "Content-Length 'abc' is not a byte count"
         status, reply = raw(s, "POST", "/infer", {})
@@ -209,7 +210,7 @@ def test_batches_above_the_cap_are_refused_before_the_policy_sees_them():
         remote = RemotePolicy(s.url, timeout=5)
         with pytest.raises(TvauditError, match=r"a batch of 3 rows exceeds this server's limit of 2 \(tvaudit serve --max-batch\)"):
             remote.predict(make_obs(3), INSTR)
-        assert s.policy.slots == []
+        assert s.resident.policy.slots == []
         remote.predict(make_obs(2), INSTR[:2])
     with PolicyServer(TinyPolicy(seed=3), max_body=4096) as s:  # the client refuses to upload what will be refused
         remote = RemotePolicy(s.url, timeout=5)

@@ -3,7 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
+from tvaudit.envs.metaworld import MetaWorldBackend
+from tvaudit.envs.metaworld_expert import scripted_expert
 from tvaudit.errors import TvauditError
 from tvaudit.training import demos as demos_mod
 from tvaudit.training.bc import lr_at

@@ -32,44 +32,36 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import multiprocessing
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
-from contextlib import contextmanager
-from dataclasses import dataclass
+from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from tvaudit.envs.metaworld import PRETRAIN, MetaWorldBackend
+from tvaudit.bank.bank import Bank, bank_dir, file_hashes, intact
+from tvaudit.bank.config import BANK_FORMAT, BankConfig, base_key, base_recipe, resolve_config
+from tvaudit.bank.parts import part_pool, run_parts
+from tvaudit.envs.metaworld import MetaWorldBackend
+from tvaudit.envs.metaworld_suites import PRETRAIN
 from tvaudit.errors import TvauditError
 from tvaudit.files import publish_dir, staged_dir, write_json
-from tvaudit.paths import cache_dir
 from tvaudit.policies.embedded import (
     EmbeddedPolicy,
-    PolicyConfig,
     init_net,
     load_net,
     save_checkpoint,
 )
 from tvaudit.policies.language import InstructionEmbeddings
-from tvaudit.provenance import file_sha256, package_versions
-from tvaudit.rollout.executors import _exit_with
+from tvaudit.provenance import package_versions
 from tvaudit.threads import torch_threads
-from tvaudit.training.bc import Sampling, TrainSet, train
-from tvaudit.training.dagger import Relabel, relabel_round
+from tvaudit.training.bc import TrainSet, train
+from tvaudit.training.dagger import relabel_round
 from tvaudit.training.demos import load_demos
 
-BANK_FORMAT = 5  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time;
-# 4: reach experts aim the TCP (envs.metaworld.TCP_AIMED), skill-balanced minibatches, DAgger relabels failed rollouts;
-# 5: DAgger rollouts through the audit's episode runner, so the flow head's noise is drawn per episode (the flow
-# banks change; the deterministic l1 and discrete banks are bitwise the same tensors as format 4's)
 LORA_TARGETS = r"vlm\.(lang_proj|state_proj|blocks\.\d+\.fc[12])"
 LORA_FULL_MODULES = ["action_head", "proprio_projector"]  # fully trained in every expert (modules_to_save)
 REPLICATE_SEED_STRIDE = 10_000  # expert seeds of training-seed replicates (bank.variants): apart from every bank seed
@@ -84,203 +76,9 @@ def with_lora(net: torch.nn.Module, rank: int, alpha: float):
                                           modules_to_save=list(LORA_FULL_MODULES)))
 
 
-class BankConfig(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class Builder:
+    """One bank's recipe, built into `out`: theta_base, the experts, theta_goal and the manifest of them."""
 
-    suite: str = "mt10"
-    policy: PolicyConfig = PolicyConfig()
-    goal: Literal["multitask", "merged"] = "multitask"
-    skills: tuple[str, ...] | None = None  # a subset of the suite (None: all of it)
-    pretrain_skills: tuple[str, ...] | None = None  # None: every pretrain task
-    init_seed: int = 42  # shared initialization of theta_base
-    seed: int = 0  # demonstrations, minibatches, DAgger
-    demo_sigma: float = Field(0.3, ge=0)
-    pretrain_demos: int = Field(15, ge=1)  # successful episodes per pretrain task
-    suite_demos: int = Field(30, ge=1)  # successful episodes per suite skill
-    batch_size: int = Field(256, ge=1)
-    sampling: Sampling = "skills"  # minibatch rows: uniform over skills, then rows ("rows": uniform over rows)
-    base_steps: int = Field(3000, ge=1)
-    base_lr: float = 1e-3
-    goal_steps: int = Field(3000, ge=1)
-    goal_lr: float = 5e-4
-    expert_steps: int = Field(800, ge=1)
-    expert_lr: float = 2e-3
-    dagger_rounds: int = Field(2, ge=0)
-    dagger_episodes: int = Field(40, ge=1)  # rollouts per skill per round
-    dagger_relabel: Relabel = "failed"  # which rollouts join the data: only the "failed" ones, or "all"
-    goal_dagger_steps: int = Field(1500, ge=1)
-    expert_dagger_steps: int = Field(400, ge=1)
-    lora_rank: int = Field(16, ge=1)
-    lora_alpha: float = 32.0
-    merge_scale: float = 1.0  # goal="merged": theta_base + merge_scale * sum_i tau_i
-
-    @classmethod
-    def tiny(cls, suite: str = "mt10", head: str = "l1", goal: str = "multitask") -> BankConfig:
-        """A bank that builds in seconds on one core: two skills, a narrow net, a few steps.
-        Its success rates mean nothing; its structure is the full bank's."""
-        backend = MetaWorldBackend()
-        return cls(suite=suite, policy=PolicyConfig(head=head, width=32, proprio_width=8, head_width=32, bins=256),
-                   goal=goal, skills=tuple(backend.suite(suite).names[:2]), pretrain_skills=("door-close", "reach-wall"),
-                   pretrain_demos=1, suite_demos=1, batch_size=32, base_steps=20, goal_steps=20, expert_steps=20,
-                   dagger_rounds=1, dagger_episodes=1, goal_dagger_steps=10, expert_dagger_steps=10, lora_rank=4,
-                   lora_alpha=8.0)
-
-    @classmethod
-    def quick(cls, suite: str = "mt10", head: str = "l1", goal: str = "multitask") -> BankConfig:
-        """The quick demo's bank: four skills, theta_base on twelve pretrain tasks, a narrow net and short
-        training, no DAgger; it builds in minutes where the full bank takes a quarter hour and, unlike `tiny`,
-        it learns (its goal and experts solve their skills' episodes)."""
-        return cls(suite=suite, policy=PolicyConfig(head=head, width=128, depth=4, proprio_width=32, head_width=128),
-                   goal=goal, skills=QUICK_SKILLS.get(suite), pretrain_skills=QUICK_PRETRAIN, pretrain_demos=3,
-                   suite_demos=15, batch_size=128, base_steps=1000, goal_steps=600, expert_steps=200,
-                   dagger_rounds=0, dagger_episodes=5, lora_rank=8, lora_alpha=16.0)
-
-    def key(self) -> str:
-        return hashlib.sha256(json.dumps({"format": BANK_FORMAT, **self.model_dump(mode="json")}, sort_keys=True).encode()).hexdigest()[:12]
-
-
-# what theta_base depends on (with the pretrain tasks): banks that agree on these share one (`_Builder.base`)
-BASE_FIELDS = ("policy", "init_seed", "seed", "demo_sigma", "pretrain_demos", "batch_size", "sampling", "base_steps",
-               "base_lr")
-
-
-def base_recipe(cfg: BankConfig) -> dict:
-    fields = cfg.model_dump(mode="json")
-    return {f: fields[f] for f in BASE_FIELDS}
-
-
-def base_key(cfg: BankConfig, pretrain: list[str]) -> str:
-    recipe = {"format": BANK_FORMAT, "pretrain": pretrain, **base_recipe(cfg)}
-    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
-
-
-# the quick bank's skills per suite (None: the whole suite) and its theta_base tasks
-QUICK_SKILLS = {"mt10": ("reach", "door-open", "drawer-open", "button-press-topdown")}
-QUICK_PRETRAIN = PRETRAIN[:12]
-
-# the configs a plan (`bank: {config: NAME}`) and `tvaudit bank build --config NAME` can name: (suite, head, goal) -> config
-PRESETS: dict[str, Callable[[str, str, str], BankConfig]] = {
-    "default": lambda suite, head, goal: BankConfig(suite=suite, goal=goal, policy=PolicyConfig(head=head)),
-    "quick": BankConfig.quick,
-    "tiny": BankConfig.tiny,
-}
-
-
-@dataclass(frozen=True)
-class Bank:
-    root: Path
-    config: BankConfig
-    manifest: dict
-
-    @property
-    def base(self) -> Path:
-        return self.root / "base.safetensors"
-
-    @property
-    def goal(self) -> Path:
-        return self.root / "goal.safetensors"
-
-    @property
-    def skills(self) -> list[str]:
-        return list(self.manifest["skills"])
-
-    @property
-    def experts(self) -> dict[str, Path]:
-        """skill -> PEFT LoRA adapter dir (adapter_config.json + adapter_model.safetensors)."""
-        return {s: self.root / "experts" / s for s in self.skills}
-
-    @property
-    def dense_experts(self) -> dict[str, Path]:
-        """skill -> the expert's merged weights (theta_exp_i as one checkpoint)."""
-        return {s: self.root / "dense" / f"{s}.safetensors" for s in self.skills}
-
-    @property
-    def vectors(self) -> dict[str, Path]:
-        """skill -> tau_i safetensors."""
-        return {s: self.root / "vectors" / f"{s}.safetensors" for s in self.skills}
-
-    def checkpoint(self, which: str) -> Path:
-        if which == "goal":
-            return self.goal
-        if which == "base":
-            return self.base
-        if which in self.skills:
-            return self.dense_experts[which]
-        raise TvauditError(f"bank {self.root.name}: no model {which!r}; choose goal, base or a skill: {', '.join(self.skills)}")
-
-    def policy(self, which: str, seed: int = 0, embeddings: InstructionEmbeddings | None = None) -> EmbeddedPolicy:
-        """theta_goal ("goal"), theta_base ("base") or theta_exp_i (a skill name) as a policy."""
-        return EmbeddedPolicy.from_checkpoint(self.checkpoint(which), seed=seed, embeddings=embeddings)
-
-
-def resolve_config(suite: str | None = None, head: str | None = None, config: BankConfig | None = None,
-                   goal: str | None = None) -> BankConfig:
-    """`config` (default BankConfig()) with any of suite / head / goal given here replacing its own; names checked."""
-    fields = (config or BankConfig()).model_dump()
-    fields.update({k: v for k, v in (("suite", suite), ("goal", goal)) if v is not None})
-    if head is not None:
-        fields["policy"]["head"] = head
-    try:
-        cfg = BankConfig.model_validate(fields)
-    except ValidationError as e:
-        problems = "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']} (got {err['input']!r})" for err in e.errors())
-        raise TvauditError(f"bad bank config: {problems}") from None
-    backend = MetaWorldBackend()
-    backend.suite(cfg.suite)
-    if cfg.suite == "pretrain":
-        raise TvauditError("the bank's suite cannot be 'pretrain' (theta_base is trained on it); choose one of: "
-                           + ", ".join(n for n in backend.suites() if n != "pretrain"))
-    for s in cfg.skills or ():
-        backend.skill(cfg.suite, s)
-    for s in cfg.pretrain_skills or ():
-        backend.skill("pretrain", s)
-    return cfg
-
-
-def bank_dir(cfg: BankConfig, root: Path | None = None) -> Path:
-    root = Path(root) if root is not None else cache_dir() / "banks"
-    return root / f"{cfg.suite}-{cfg.policy.head}-{cfg.goal}-{cfg.key()}"
-
-
-def _file_hashes(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): file_sha256(p) for p in sorted(root.rglob("*")) if p.is_file() and p.name != "manifest.json"}
-
-
-def _intact(root: Path) -> dict | None:
-    """The manifest of a complete bank whose files all match their recorded hashes, else None."""
-    try:
-        manifest = json.loads((root / "manifest.json").read_text())
-    except (OSError, ValueError):
-        return None
-    files = manifest.get("files", {})
-    if not files or _file_hashes(root) != files:
-        return None
-    return manifest
-
-
-def load_bank(suite: str | None = None, head: str | None = None, config: BankConfig | None = None, goal: str | None = None,
-              root: Path | None = None) -> Bank:
-    """An already built bank; raises TvauditError (with the build command) if it is missing or damaged."""
-    cfg = resolve_config(suite, head, config, goal)
-    path = bank_dir(cfg, root)
-    manifest = _intact(path)
-    if manifest is None:
-        state = "is damaged (a file does not match its manifest hash)" if path.exists() else "is not built"
-        raise TvauditError(f"bank {path.name} {state}; build it with `tvaudit bank build --suite {cfg.suite} "
-                           f"--head {cfg.policy.head}" + (" --goal merged" if cfg.goal == "merged" else "") + "` (or build_bank())")
-    return Bank(path, cfg, manifest)
-
-
-def open_bank(path: str | Path) -> Bank:
-    """A bank from its directory."""
-    path = Path(path)
-    manifest = _intact(path)
-    if manifest is None:
-        raise TvauditError(f"{path}: not a complete model bank (manifest.json missing or a file does not match its hash)")
-    return Bank(path, BankConfig(**manifest["config"]), manifest)
-
-
-class _Builder:
     def __init__(self, cfg: BankConfig, out: Path, log: Callable[[str], None], base: Path | None = None):
         self.cfg, self.out, self.log = cfg, out, log
         self.base_file = base or out / "base.safetensors"  # a variant (bank.variants) trains from its bank's base
@@ -291,9 +89,11 @@ class _Builder:
         self.pretrain = list(cfg.pretrain_skills or PRETRAIN)
         self.embeddings = InstructionEmbeddings()
         self.manifest: dict = {"format": BANK_FORMAT, "config": cfg.model_dump(mode="json"), "key": cfg.key(),
-                               "skills": self.skills, "pretrain_skills": self.pretrain, "max_steps": self.suite.max_steps,
+                               "skills": self.skills, "pretrain_skills": self.pretrain,
+                               "max_steps": self.suite.max_steps,
                                "seeds": {"init_seed": cfg.init_seed, "seed": cfg.seed}, "demos": {}, "loss": {},
-                               "dagger_success": {}, "dagger_selected": {}, "embeddings": {}, "timing_s": {}, "versions": package_versions()}
+                               "dagger_success": {}, "dagger_selected": {}, "embeddings": {}, "timing_s": {},
+                               "versions": package_versions()}
 
     def _prompts(self, suite: str, skills: list[str]) -> np.ndarray:
         s = self.backend.suite(suite)
@@ -335,7 +135,8 @@ class _Builder:
                 break
             for skill, (states, actions) in new.items():
                 data.extend(skills.index(skill), states, actions)
-            self.manifest["loss"][f"{name}/dagger{r}"] = train(model, data, steps, lr, self.cfg.batch_size, seed + 1 + r, self.cfg.sampling)
+            self.manifest["loss"][f"{name}/dagger{r}"] = train(model, data, steps, lr, self.cfg.batch_size,
+                                                               seed + 1 + r, self.cfg.sampling)
         model.load_state_dict(best[2])
         self.manifest["dagger_success"][name] = rates
         self.manifest["dagger_selected"][name] = best[1]
@@ -357,7 +158,8 @@ class _Builder:
             data = self._demos("pretrain", self.pretrain, self.cfg.pretrain_demos)
             net = init_net(self.cfg.policy, self.cfg.init_seed)
             self.log(f"theta_base: BC on {len(self.pretrain)} pretrain tasks, {len(data)} samples")
-            self.manifest["loss"]["base"] = train(net, data, self.cfg.base_steps, self.cfg.base_lr, self.cfg.batch_size, self.cfg.seed, self.cfg.sampling)
+            self.manifest["loss"]["base"] = train(net, data, self.cfg.base_steps, self.cfg.base_lr, self.cfg.batch_size,
+                                                  self.cfg.seed, self.cfg.sampling)
             save_checkpoint(net, self.out / "base.safetensors", {"tvaudit.model": "theta_base"})
             self._share_base(shared)
         self.manifest["base_shared"] = shared.name
@@ -367,7 +169,8 @@ class _Builder:
         return self.out.parent / "bases" / f"{self.cfg.policy.head}-{base_key(self.cfg, self.pretrain)}"
 
     def _share_base(self, shared: Path) -> None:
-        """theta_base into the bases cache (a temporary directory renamed into place), for the next bank of this head."""
+        """theta_base into the bases cache (a temporary directory renamed into place), for the next bank of this
+        head."""
         with staged_dir(shared) as tmp:
             shutil.copyfile(self.out / "base.safetensors", tmp / "base.safetensors")
             write_json(tmp / "manifest.json", {
@@ -375,8 +178,8 @@ class _Builder:
                 "recipe": base_recipe(self.cfg), "pretrain_skills": self.pretrain,
                 "demos": {k: v for k, v in self.manifest["demos"].items() if k.startswith("pretrain/")},
                 "embeddings": {k: v for k, v in self.manifest["embeddings"].items() if k.startswith("pretrain/")},
-                "loss": self.manifest["loss"]["base"], "versions": package_versions(), "files": _file_hashes(tmp)})
-            if _intact(shared) is None:  # another bank of this head may have shared it meanwhile
+                "loss": self.manifest["loss"]["base"], "versions": package_versions(), "files": file_hashes(tmp)})
+            if intact(shared) is None:  # another bank of this head may have shared it meanwhile
                 publish_dir(tmp, shared)
 
     def expert_seed(self, skill: str, replicate: int = 0) -> int:
@@ -392,8 +195,10 @@ class _Builder:
         torch.manual_seed(seed)  # PEFT draws lora_A from torch's global RNG: seed it per expert, not per process
         model = with_lora(net, self.cfg.lora_rank, self.cfg.lora_alpha)
         self.log(f"theta_exp[{skill}]: LoRA r={self.cfg.lora_rank} on {len(data)} samples")
-        self.manifest["loss"][f"expert/{skill}"] = train(model, data, self.cfg.expert_steps, self.cfg.expert_lr, self.cfg.batch_size, seed, self.cfg.sampling)
-        self._with_dagger(f"expert/{skill}", model, data, [skill], self.cfg.expert_dagger_steps, self.cfg.expert_lr, seed)
+        self.manifest["loss"][f"expert/{skill}"] = train(model, data, self.cfg.expert_steps, self.cfg.expert_lr,
+                                                         self.cfg.batch_size, seed, self.cfg.sampling)
+        self._with_dagger(f"expert/{skill}", model, data, [skill], self.cfg.expert_dagger_steps, self.cfg.expert_lr,
+                          seed)
         model.save_pretrained(str(self.out / "experts" / skill))
         merged = model.merge_and_unload()
         save_checkpoint(merged, self.out / "dense" / f"{skill}.safetensors", {"tvaudit.model": f"theta_exp/{skill}"})
@@ -405,7 +210,8 @@ class _Builder:
 
         out = self.out / "vectors" / f"{skill}.safetensors"
         write_task_vector(self.out / "experts" / skill, self.base_file, out)
-        (self.out / "vectors" / f"{skill}.manifest.json").unlink(missing_ok=True)  # its absolute paths point into the build dir
+        # its absolute paths point into the build dir
+        (self.out / "vectors" / f"{skill}.manifest.json").unlink(missing_ok=True)
 
     def multitask_goal(self, skills: list[str] | None = None, out: Path | None = None) -> None:
         """theta_goal's recipe on `skills` (default: the bank's) into `out` (default: the bank's goal)."""
@@ -414,7 +220,8 @@ class _Builder:
         data = self._demos(self.cfg.suite, skills, self.cfg.suite_demos)
         net = load_net(self.out / "base.safetensors")
         self.log(f"theta_goal: multitask fine-tune on {len(skills)} skills, {len(data)} samples")
-        self.manifest["loss"]["goal"] = train(net, data, self.cfg.goal_steps, self.cfg.goal_lr, self.cfg.batch_size, self.cfg.seed + 7, self.cfg.sampling)
+        self.manifest["loss"]["goal"] = train(net, data, self.cfg.goal_steps, self.cfg.goal_lr, self.cfg.batch_size,
+                                              self.cfg.seed + 7, self.cfg.sampling)
         self._with_dagger("goal", net, data, skills, self.cfg.goal_dagger_steps, self.cfg.goal_lr, self.cfg.seed + 7)
         save_checkpoint(net, out or self.out / "goal.safetensors", {"tvaudit.model": "theta_goal/multitask"})
         self._timed("goal", t0)
@@ -444,8 +251,9 @@ class _Builder:
         with torch_threads(1), part_pool(workers) as pool:
             # every skill's demonstrations on the workers first: theta_base waits for the pretrain tasks' only, and
             # trains while the workers generate the suite's (they are seeded per skill and episode: the same rows)
-            shared = _intact(self._shared_base())  # found: theta_base is not trained again, nor its data made
-            pretrain = [] if shared is not None else self._demos_on(pool, "pretrain", self.pretrain, self.cfg.pretrain_demos)
+            shared = intact(self._shared_base())  # found: theta_base is not trained again, nor its data made
+            pretrain = [] if shared is not None else self._demos_on(pool, "pretrain", self.pretrain,
+                                                                     self.cfg.pretrain_demos)
             suite = self._demos_on(pool, self.cfg.suite, self.skills, self.cfg.suite_demos)
             for f in pretrain:
                 f.result()
@@ -468,7 +276,7 @@ class _Builder:
         for key in PART_KEYS:  # one order for any `workers`
             self.manifest[key] = dict(sorted(self.manifest[key].items()))
         self._timed("total", t0)
-        self.manifest["files"] = _file_hashes(self.out)
+        self.manifest["files"] = file_hashes(self.out)
         (self.out / "manifest.json").write_text(json.dumps(self.manifest, indent=1))
         return self.manifest
 
@@ -488,7 +296,7 @@ def retrain_goal(bank: Bank, without: str, out: Path, log: Callable[[str], None]
     torch thread). Returns the recipe's manifest entries (demonstrations, losses, DAgger success, time)."""
     if without not in bank.skills:
         raise TvauditError(f"bank {bank.root.name}: no skill {without!r} to leave out; it has {', '.join(bank.skills)}")
-    builder = _Builder(bank.config, bank.root, log or (lambda _m: None))
+    builder = Builder(bank.config, bank.root, log or (lambda _m: None))
     with torch_threads(1):
         builder.multitask_goal([s for s in bank.skills if s != without], Path(out))
     return {key: builder.manifest[key] for key in ("demos", *PART_KEYS)}
@@ -500,7 +308,7 @@ def _build_part(cfg_json: str, out: str, part: str, log: Callable[[str], None] |
     Runs in a worker process (log None: its lines come back under "log") or inline.
     """
     lines: list[str] = []
-    builder = _Builder(BankConfig.model_validate_json(cfg_json), Path(out), log or lines.append)
+    builder = Builder(BankConfig.model_validate_json(cfg_json), Path(out), log or lines.append)
     with torch_threads(1):
         if part == "goal":
             builder.multitask_goal()
@@ -514,40 +322,9 @@ def _demo_part(suite: str, skill: str, episodes: int, sigma: float, seed: int) -
     load_demos(MetaWorldBackend(reset_snapshots=0), suite, skill, episodes, sigma, seed)  # no reset repeats
 
 
-@contextmanager
-def part_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
-    """`workers` spawned processes for a build's parts (spawn: no forked torch or simulator state), or None for
-    one worker: the parts then run inline. A worker exits when its driver is gone, as a rollout worker does."""
-    if workers == 1:
-        yield None
-        return
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_exit_with, initargs=(os.getpid(),))
-    try:
-        yield pool
-    finally:
-        pool.shutdown(cancel_futures=True)  # after a failure: the queued parts are not run
-
-
-def run_parts(fn: Callable[..., dict], jobs: list[tuple], pool: ProcessPoolExecutor | None, log: Callable[[str], None]):
-    """fn(*job, log)'s results as they finish: inline without a pool, else fn(*job) on the pool, whose log lines come
-    back under "log". The jobs are independent and seeded apart, so the result is the same for any number of
-    workers."""
-    if pool is None:
-        for job in jobs:
-            yield fn(*job, log)
-        return
-    futures = [pool.submit(fn, *job) for job in jobs]
-    for f in as_completed(futures):
-        result = f.result()
-        for line in result.pop("log"):
-            log(line)
-        yield result
-
-
-def build_bank(suite: str | None = None, head: str | None = None, config: BankConfig | None = None, goal: str | None = None,
-               root: Path | None = None, force: bool = False, log: Callable[[str], None] | None = None,
-               workers: int | None = None) -> Bank:
+def build_bank(suite: str | None = None, head: str | None = None, config: BankConfig | None = None,
+               goal: str | None = None, root: Path | None = None, force: bool = False,
+               log: Callable[[str], None] | None = None, workers: int | None = None) -> Bank:
     """Build (or find already built) the bank of `config` with suite / head / goal overrides.
 
     Defaults: mt10, the l1 head, the multitask goal. A second call with the same config returns the
@@ -560,10 +337,10 @@ def build_bank(suite: str | None = None, head: str | None = None, config: BankCo
     if workers < 1:
         raise TvauditError(f"workers must be >= 1 (got {workers})")
     path = bank_dir(cfg, root)
-    manifest = None if force else _intact(path)
+    manifest = None if force else intact(path)
     if manifest is not None:
         return Bank(path, cfg, manifest)
     with staged_dir(path) as tmp:
-        manifest = _Builder(cfg, tmp, log or (lambda _m: None)).run(workers)
+        manifest = Builder(cfg, tmp, log or (lambda _m: None)).run(workers)
         publish_dir(tmp, path)
     return Bank(path, cfg, manifest)

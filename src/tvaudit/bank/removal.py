@@ -17,7 +17,6 @@ depends on how many run at once, or when.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -28,7 +27,9 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
 
-from tvaudit.bank.build import Bank, BankConfig, retrain_goal, skill_prompts
+from tvaudit.bank.bank import Bank
+from tvaudit.bank.build import retrain_goal, skill_prompts
+from tvaudit.bank.config import BankConfig
 from tvaudit.envs.metaworld import MetaWorldBackend
 from tvaudit.errors import TvauditError
 from tvaudit.files import write_json
@@ -41,7 +42,7 @@ from tvaudit.provenance import (
     json_sha256,
     package_versions,
 )
-from tvaudit.rollout.executors import _exit_with
+from tvaudit.rollout.pool import close_pool, spawn_pool
 from tvaudit.training.demos import load_demos
 from tvaudit.training.removal import (
     DemoSet,
@@ -91,7 +92,8 @@ def demo_set(bank: Bank, skills: Sequence[str]) -> tuple[DemoSet, str]:
 @lru_cache(maxsize=16)
 def _demo_set(cfg_json: str, skills: tuple[str, ...], cache: str) -> tuple[DemoSet, str]:
     # memoized: a run looks its jobs up on every planning round
-    backend, cfg = MetaWorldBackend(reset_snapshots=0), BankConfig.model_validate_json(cfg_json)  # demos: no reset repeats
+    # demos: no reset repeats
+    backend, cfg = MetaWorldBackend(reset_snapshots=0), BankConfig.model_validate_json(cfg_json)
     suite = backend.suite(cfg.suite)
     parts = []
     for skill in skills:
@@ -201,8 +203,8 @@ def train_job(job: Job, log: Callable[[str], None] | None = None) -> dict:
         model = EmbeddedModel(net, InstructionEmbeddings())
         if job.kind == "unlearn":
             log(f"{job.name} on {job.target}: {max(job.budgets)} steps")
-            out = unlearn(model, job.name, data["forget"], data.get("retain"), RemovalRule.model_validate_json(job.rule),
-                          job.budgets)
+            out = unlearn(model, job.name, data["forget"], data.get("retain"),
+                          RemovalRule.model_validate_json(job.rule), job.budgets)
         else:
             log(f"relearning {job.target} from {job.name}: {max(job.budgets)} steps")
             out = finetune(model, data["forget"], TrainRule.model_validate_json(job.rule), job.budgets, label)
@@ -263,7 +265,8 @@ class Trainer:
         for j, d in zip(jobs, dirs):
             if d not in self._running and d not in todo and lookup(j) is None:
                 todo[d] = j
-        order = sorted(todo, key=lambda d: todo[d].kind != "retrain")  # the longest first: the others fill the other cores
+        # the longest first: the others fill the other cores
+        order = sorted(todo, key=lambda d: todo[d].kind != "retrain")
         if todo:
             names = ", ".join(f"{todo[d].kind} {todo[d].name} on {todo[d].target}" for d in order)
             where = "inline" if self.workers == 1 else f"in the background on {self.workers} process(es)"
@@ -292,9 +295,7 @@ class Trainer:
 
     def _processes(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            # a worker exits when its driver is gone (killed with -9), as a rollout pool worker does
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_exit_with, initargs=(os.getpid(),))
+            self._pool = spawn_pool(self.workers)
         return self._pool
 
     def close(self) -> None:
@@ -302,10 +303,7 @@ class Trainer:
         caches its checkpoints only once it has finished: a resumed run trains it again)."""
         if self._pool is None:
             return
-        if self._running:
-            for process in list(self._pool._processes.values()):  # no public terminate before Python 3.14
-                process.terminate()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        close_pool(self._pool, terminate=bool(self._running))
         self._pool, self._running = None, {}
 
 

@@ -2,7 +2,7 @@
 
 The training-seed probe (paper, Supp. B) needs tau_i^(s) for K independent training runs of one
 skill's expert, the LoRA-rank probe (Supp. `tab:rank`) tau_i at ranks {16, 32, 64} (alpha_LoRA = 2r).
-A variant is trained by the bank's own recipe (`_Builder.expert`) from the bank's theta_base file,
+A variant is trained by the bank's own recipe (`bank.build.Builder.expert`) from the bank's theta_base file,
 so theta_base and theta_goal are the bank's, bitwise; only the expert's seed (LoRA init, minibatch
 order, DAgger rollouts: the demonstrations are the bank's) or its rank changes. Replicate 0 at the
 bank's rank is the bank's own expert, which is reused, not retrained.
@@ -24,7 +24,10 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from tvaudit.bank.build import PART_KEYS, Bank, BankConfig, _Builder, _file_hashes, _intact, part_pool, run_parts
+from tvaudit.bank.bank import Bank, file_hashes, intact
+from tvaudit.bank.build import PART_KEYS, Builder
+from tvaudit.bank.config import BankConfig
+from tvaudit.bank.parts import part_pool, run_parts
 from tvaudit.errors import TvauditError
 from tvaudit.files import publish_dir, staged_dir, write_json
 from tvaudit.provenance import package_versions
@@ -83,7 +86,7 @@ def _build_variant(bank_root: str, cfg_json: str, variant_json: str, out: str, l
     (log None: its lines come back under "log") or inline."""
     bank, v, out_dir, lines = Path(bank_root), Variant.model_validate_json(variant_json), Path(out), []
     cfg = variant_config(BankConfig.model_validate_json(cfg_json), v)
-    builder = _Builder(cfg, out_dir, log or lines.append, base=bank / "base.safetensors")
+    builder = Builder(cfg, out_dir, log or lines.append, base=bank / "base.safetensors")
     for sub in ("experts", "dense", "vectors"):
         (out_dir / sub).mkdir()
     with torch_threads(1):
@@ -94,7 +97,7 @@ def _build_variant(bank_root: str, cfg_json: str, variant_json: str, out: str, l
                 "lora_alpha": cfg.lora_alpha, "demos": builder.manifest["demos"],
                 "embeddings": builder.manifest["embeddings"], **{k: builder.manifest[k] for k in PART_KEYS},
                 "versions": package_versions()}
-    manifest["files"] = _file_hashes(out_dir)
+    manifest["files"] = file_hashes(out_dir)
     write_json(out_dir / "manifest.json", manifest)
     return {"variant": variant_json, "log": lines}
 
@@ -110,7 +113,7 @@ def variant_vectors(bank: Bank, variants: Sequence[Variant], build: bool = True,
     for v in dict.fromkeys(variants):
         if is_bank_expert(bank, v):
             out[v.name] = bank.vectors[v.skill]
-        elif _intact(variant_dir(bank, v)) is not None:
+        elif intact(variant_dir(bank, v)) is not None:
             out[v.name] = _vector_file(variant_dir(bank, v), v.skill)
         elif not build:
             raise TvauditError(f"expert variant {v.name} of bank {bank.root.name} is not built (or damaged); run the "

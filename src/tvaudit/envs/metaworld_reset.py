@@ -1,6 +1,6 @@
 """A Meta-World reset put back from what the first reset of its initial state left.
 
-A reset with a frozen random vector depends on nothing but the vector (envs.metaworld.retarget_sim): two
+A reset with a frozen random vector depends on nothing but the vector (envs.metaworld_sim.retarget_sim): two
 passes of 50 hand-settling steps, about 8 ms, while an audit resets each (skill, init index) once per
 condition, tens of times in an audit. So the backend keeps, per initial state, a `ResetSnapshot` of the first
 reset's result: the whole MjData (a copy holds about 0.6 MB), the model arrays Meta-World writes, the env's
@@ -86,7 +86,8 @@ class DataView:
     dtype: np.dtype
 
     def over(self, data) -> np.ndarray:
-        return np.ndarray(self.shape, self.dtype, buffer=getattr(data, self.field), offset=self.offset, strides=self.strides)
+        return np.ndarray(self.shape, self.dtype, buffer=getattr(data, self.field), offset=self.offset,
+                          strides=self.strides)
 
 
 @dataclass(frozen=True)

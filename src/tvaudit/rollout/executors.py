@@ -14,16 +14,14 @@ envs and the same policy batches: a deterministic env gives identical results.
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-import threading
-import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from pathlib import Path
 
 from tvaudit.errors import TvauditError
+from tvaudit.rollout.pool import close_pool, spawn_pool
 from tvaudit.rollout.runtime import Runtime, RuntimeSpec
 from tvaudit.rollout.store import EpisodeRecord, ResultsStore
 from tvaudit.rollout.worker import Batch, ResidentWorker, run_batches
@@ -68,30 +66,13 @@ class LocalExecutor(Executor):
 _worker: ResidentWorker | None = None  # the one resident policy of a pool worker process
 _worker_store: ResultsStore | None = None
 
-
-PARENT_CHECK_S = 0.5  # how often a pool worker checks that its driver is alive
-
-
-def _exit_with(parent: int) -> None:
-    """Exit this worker as soon as `parent` (its driver) is gone: a driver killed with -9 cannot shut its
-    pool down, and an orphaned worker would roll out more episodes and then block on its queue forever,
-    holding its simulators and the store."""
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(PARENT_CHECK_S)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="tvaudit-driver-watch", daemon=True).start()
-
-
 # Rollout workers yield the CPU to the training an audit runs beside them (bank.removal.Trainer): a run waits
 # for its longest training job (the retrain oracle), while the rollouts planned meanwhile have slack.
 ROLLOUT_NICE = 10
 
 
-def _init_pool_worker(runtime: RuntimeSpec, store_path: str, parent: int) -> None:
+def _init_pool_worker(runtime: RuntimeSpec, store_path: str) -> None:
     global _worker, _worker_store
-    _exit_with(parent)
     os.nice(ROLLOUT_NICE)
     _worker = ResidentWorker(runtime)
     _worker_store = ResultsStore(store_path)
@@ -113,12 +94,7 @@ class ProcessExecutor(Executor):
         if workers < 1:
             raise TvauditError(f"--workers must be >= 1 (got {workers})")
         self.workers = workers
-        self._pool = ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_pool_worker,
-            initargs=(runtime, str(store_path), os.getpid()),
-        )
+        self._pool = spawn_pool(workers, _init_pool_worker, (runtime, str(store_path)))
 
     def run(self, batches: Sequence[Batch], on_episode: OnEpisode) -> None:
         futures = {self._pool.submit(_run_pool_batch, b) for b in batches}
@@ -134,7 +110,7 @@ class ProcessExecutor(Executor):
             raise
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        close_pool(self._pool)
 
 
 # ray ------------------------------------------------------------------------

@@ -15,7 +15,8 @@ from typing import Literal
 import numpy as np
 
 from tvaudit.envs.base import ClosedLoopEnv
-from tvaudit.envs.metaworld import MetaWorldBackend, scripted_expert
+from tvaudit.envs.metaworld import MetaWorldBackend
+from tvaudit.envs.metaworld_expert import scripted_expert
 from tvaudit.errors import TvauditError
 from tvaudit.policies.base import Policy
 from tvaudit.rollout.episodes import Episode, run_episodes
