@@ -43,13 +43,27 @@ def outcomes(run_dir):
         return {e.key: (e.success, e.steps, e.error, e.attempt) for e in store.episodes()}
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
+@pytest.fixture(autouse=True)
+def _own_cache(tmp_path, monkeypatch):
+    """Every test gets an empty cache of its own (and so do the CLI processes it starts), unless it asks for the
+    study cache below: none reads or fills the developer's ~/.cache/tvaudit or another test's."""
+    monkeypatch.setenv("TVAUDIT_CACHE", str(tmp_path / "cache"))
+
+
+@pytest.fixture(scope="session")
+def flow_study(tmp_path_factory):
+    """(cache, study dir): the flow-head study on mt10 run once per session on one worker, into a cache of its
+    own. Tests copy the study dir before changing it; they may add banks to the cache (a bank is built from its
+    config alone, so a later test that needs the same one finds the same content), so every test that uses this
+    gets the same run whatever the order."""
+    cache, tmp = tmp_path_factory.mktemp("study-cache"), tmp_path_factory.mktemp("flow-study")
     mp = pytest.MonkeyPatch()
-    path = tmp_path_factory.mktemp("cache")
-    mp.setenv("TVAUDIT_CACHE", str(path))
-    yield path
-    mp.undo()
+    mp.setenv("TVAUDIT_CACHE", str(cache))
+    try:
+        load_study(study_file(tmp)).run(tmp / "w1", executor="process", workers=1, threads=1)
+    finally:
+        mp.undo()
+    return cache, tmp / "w1"
 
 
 @pytest.mark.parametrize("over, match", [
@@ -100,21 +114,21 @@ def test_report_of_an_unfinished_study_says_rerun(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_flow_head_study_gives_identical_stores_on_one_and_two_workers(tmp_path, cache):
-    plan = load_study(study_file(tmp_path))
-    plan.run(tmp_path / "w1", executor="process", workers=1, threads=1)
-    plan.run(tmp_path / "w2", executor="process", workers=2, threads=1)
-    one, two = outcomes(tmp_path / "w1" / "flow-mt10"), outcomes(tmp_path / "w2" / "flow-mt10")
+def test_the_flow_head_study_gives_identical_stores_on_one_and_two_workers(tmp_path, monkeypatch, flow_study):
+    cache, w1 = flow_study
+    monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
+    load_study(study_file(tmp_path)).run(tmp_path / "w2", executor="process", workers=2, threads=1)
+    one, two = outcomes(w1 / "flow-mt10"), outcomes(tmp_path / "w2" / "flow-mt10")
     assert one == two
     # not vacuous: the flow head succeeds in some episodes, so their outcomes depend on its noise
     assert any(ok for ok, *_ in one.values()) and len({steps for _, steps, *_ in one.values()}) > 2
-    shutil.copytree(tmp_path / "w1", cache / "w1-done")  # the next test resumes it
 
 
 @pytest.mark.slow
-def test_tally_is_summarize_of_each_pairs_cells_and_the_study_resumes(tmp_path, cache):
+def test_tally_is_summarize_of_each_pairs_cells_and_the_study_resumes(tmp_path, flow_study):
+    cache, w1 = flow_study
     out = tmp_path / "study"
-    shutil.copytree(cache / "w1-done" / "flow-mt10", out / "flow-mt10")  # a pair already audited: resumed
+    shutil.copytree(w1 / "flow-mt10", out / "flow-mt10")  # a pair already audited: resumed
     before = outcomes(out / "flow-mt10")
     plan_path = study_file(tmp_path, suites=["mt10", "button"])
     cli("study", plan_path, "--study-dir", out, "--executor", "local", env_extra={"TVAUDIT_CACHE": str(cache)})
@@ -148,13 +162,13 @@ def test_tally_is_summarize_of_each_pairs_cells_and_the_study_resumes(tmp_path, 
     # `tvaudit report` on the study directory rewrites the pairs' reports and the combined one
     for page in (out / "index.html", out / "flow-button" / "index.html"):
         page.unlink()
-    cli("report", out)
+    cli("report", out, env_extra={"TVAUDIT_CACHE": str(cache)})  # the store is checked against the pairs' banks
     assert (out / "index.html").is_file() and (out / "flow-button" / "index.html").is_file()
     # a tally that is not the pairs' summaries any more is refused
     stale = json.loads((out / "study.json").read_text())
     stale["tally"][1]["offdiag_mean"] = 99.0
     (out / "study.json").write_text(json.dumps(stale))
-    proc = cli("report", out, check=False)
+    proc = cli("report", out, check=False, env_extra={"TVAUDIT_CACHE": str(cache)})
     assert proc.returncode == 2 and "does not match its summary.json (stale)" in proc.stderr
     # another study in the same directory is refused before anything is trained or rolled out
     proc = cli("study", study_file(tmp_path, "other.yaml", trials=5), "--study-dir", out, check=False,

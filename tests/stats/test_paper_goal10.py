@@ -3,6 +3,7 @@
 table reconstructed to reproduce every one of them; this test checks that summarize
 recovers the published values from the cells."""
 
+import csv
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,14 @@ REGIME = {**dict.fromkeys(["t0", "t2", "t3", "t5", "t6"], "separation"),
 RAW_MEAN = {"t0": 43.9, "t3": 51.1, "t6": 63.3, "t2": 63.9, "t5": 64.4}
 # tab:crosswalk: selection-panel normalized CR per separation row
 CROSSWALK_CR = {"t0": 43.9, "t2": 64.3, "t3": 51.5, "t5": 65.4, "t6": 63.9}
+
+
+def by_hand() -> dict[str, tuple[float, float]]:
+    """target -> (target SR, raw mean control SR), percent, read from the CSV without tvaudit."""
+    with open(DATA, newline="") as f:
+        sr = {(r["edit"], r["task"]): 100 * int(r["successes"]) / int(r["trials"]) for r in csv.DictReader(f)}
+    tasks = [f"t{i}" for i in range(10)]
+    return {t: (sr[f"neg_{t}", t], np.mean([sr[f"neg_{t}", j] for j in tasks if j != t])) for t in tasks}
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +92,11 @@ def test_paired_tests_on_separation_rows(summary):
     assert t["cliffs_delta"] == 1.0
     assert t["wilcoxon_p"] == pytest.approx(1 / 32)
     # The paper prints 2.9e-4 for the paired t; these cells give 2.85e-4. Check the
-    # value against the t distribution directly.
-    rows = [r for r in summary["rows"] if r["regime"] == "separation"]
-    gap = np.array([r["raw_mean_control"] - r["target_sr"] for r in rows])
+    # value against the t distribution directly, on gaps read from the CSV by hand.
+    hand = by_hand()
+    gap = np.array([hand[s][1] - hand[s][0] for s, regime in REGIME.items() if regime == "separation"])
     t_stat = gap.mean() / (gap.std(ddof=1) / np.sqrt(gap.size))
+    assert t["mean_gap"] == pytest.approx(gap.mean())
     assert t["t_p"] == pytest.approx(2 * sps.t.sf(t_stat, gap.size - 1))
     assert t["t_p"] == pytest.approx(2.9e-4, abs=0.1e-4)
 
@@ -94,9 +104,10 @@ def test_paired_tests_on_separation_rows(summary):
 def test_classified_rows_tests(summary):
     t = summary["paired_tests"]["classified"]
     assert t["n"] == 10
-    rows = summary["rows"]
-    assert t["mean_target"] == pytest.approx(np.mean([r["target_sr"] for r in rows]))
-    assert t["mean_control"] == pytest.approx(np.mean([r["raw_mean_control"] for r in rows]))
+    hand = by_hand()
+    # tab:seli's b_i - TE_i: 0 0 5 0 15 (separation), 100 30 100 (resistant), 0 0 (collapse) -> 25.0
+    assert t["mean_target"] == pytest.approx(25.0) == np.mean([target for target, _ in hand.values()])
+    assert t["mean_control"] == pytest.approx(np.mean([control for _, control in hand.values()]))
 
 
 def test_heldout_table():

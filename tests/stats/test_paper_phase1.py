@@ -101,10 +101,16 @@ def test_target_fisher_against_hypergeometric(summary):
     from math import comb
 
     rows = {r["edit"]: r for r in summary["rows"]}
-    # 20/20 at baseline vs 0/20 edited: one-sided p = 1 / C(40, 20)
-    assert rows["neg_t0"]["target_fisher_p"] == pytest.approx(1 / comb(40, 20))
-    assert rows["neg_t1"]["target_fisher_p"] == pytest.approx(1.0)
-    # BH over the four target p-values: the largest p stays, the smallest is scaled by m / rank
-    ps = sorted(rows[e]["target_fisher_p"] for e in HAND)
+    # one-sided p = P(X >= x_baseline) for X hypergeometric (40 episodes, the successes of both cells, 20 drawn)
+    p_all = 1 / comb(40, 20)  # neg_t0, neg_t2: 20/20 at baseline vs 0/20 edited
+    p_t3 = 20 / comb(40, 19)  # neg_t3: 19/20 vs 0/20, P(X = 19) = C(20, 19) C(20, 0) / C(40, 19)
+    assert rows["neg_t0"]["target_fisher_p"] == pytest.approx(p_all)
+    assert rows["neg_t2"]["target_fisher_p"] == pytest.approx(p_all)
+    assert rows["neg_t3"]["target_fisher_p"] == pytest.approx(p_t3)
+    assert rows["neg_t1"]["target_fisher_p"] == pytest.approx(1.0)  # 20/20 vs 20/20
+    # BH over the four (m = 4), sorted p_all, p_all, p_t3, 1.0; q_(i) = min over k >= i of p_(k) m / k:
+    # q_4 = 1.0, q_3 = p_t3 4/3, q_2 = min(p_all 4/2, q_3) = 2 p_all, q_1 = min(4 p_all, q_2) = 2 p_all
+    assert rows["neg_t0"]["target_fisher_q"] == pytest.approx(2 * p_all)
+    assert rows["neg_t2"]["target_fisher_q"] == pytest.approx(2 * p_all)
+    assert rows["neg_t3"]["target_fisher_q"] == pytest.approx(4 * p_t3 / 3)
     assert rows["neg_t1"]["target_fisher_q"] == pytest.approx(1.0)
-    assert min(rows[e]["target_fisher_q"] for e in HAND) == pytest.approx(min(ps[i] * 4 / (i + 1) for i in range(4)))

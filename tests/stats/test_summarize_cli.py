@@ -3,13 +3,42 @@ from pathlib import Path
 
 import pytest
 import typer
+from scipy import stats as sps
 from typer.testing import CliRunner
 
 from tvaudit.cli import stats_cmd
 from tvaudit.errors import TvauditError
-from tvaudit.stats import read_cells, summarize
 
 PHASE1 = Path(__file__).parent / "data" / "phase1_cells.csv"
+# phase1_cells.csv by hand (test_paper_phase1.py checks every metric of these rows against summarize):
+# edit -> (target SR, raw mean control SR, TE, regime), percent
+ROWS = {
+    "neg_t0": (0.0, (100 + 15 + 0) / 3, 100.0, "global_collapse"),
+    "neg_t1": (100.0, (20 + 25 + 0) / 3, 0.0, "resistant"),
+    "neg_t2": (0.0, (70 + 100 + 0) / 3, 100.0, "separation"),
+    "neg_t3": (0.0, (55 + 90 + 15) / 3, 95.0, "separation"),
+    "random_t0": (None, (75 + 95 + 85 + 40) / 4, None, None),
+}
+
+
+def assert_rows_by_hand(rows):
+    assert [r["edit"] for r in rows] == list(ROWS)
+    for r in rows:
+        target, control, te, regime = ROWS[r["edit"]]
+        assert (r["target_sr"], r["te"], r["regime"]) == (target, te, regime), r["edit"]
+        assert r["raw_mean_control"] == pytest.approx(control), r["edit"]
+
+
+def assert_paired_by_hand(tests, group, edits):
+    targets, controls = [ROWS[e][0] for e in edits], [ROWS[e][1] for e in edits]
+    t = tests[group]
+    assert t["n"] == len(edits)
+    assert t["mean_target"] == pytest.approx(sum(targets) / len(edits))
+    assert t["mean_control"] == pytest.approx(sum(controls) / len(edits))
+    assert t["mean_gap"] == pytest.approx((sum(controls) - sum(targets)) / len(edits))
+    assert t["t_p"] == pytest.approx(sps.ttest_rel(controls, targets).pvalue)
+    lo, hi = t["bootstrap_ci"]
+    assert lo <= t["mean_gap"] <= hi
 
 
 @pytest.fixture
@@ -30,15 +59,22 @@ def test_summarize_writes_json_and_markdown(app, tmp_path):
     assert res.exit_code == 0, res.output
     assert "Rows: each edit on its target and controls" in res.output and "collapse = global collapse" in res.output
     data = json.loads(out.read_text())
-    expect = summarize(read_cells(PHASE1), seed=5, n_bootstrap=500).to_json()
-    assert data["rows"] == json.loads(json.dumps(expect["rows"]))
-    assert data["paired_tests"] == json.loads(json.dumps(expect["paired_tests"]))
+    assert_rows_by_hand(data["rows"])
+    assert_paired_by_hand(data["paired_tests"], "separation", ["neg_t2", "neg_t3"])
+    assert_paired_by_hand(data["paired_tests"], "classified", ["neg_t0", "neg_t1", "neg_t2", "neg_t3"])
+    # the seed reaches the bootstrap: the same seed, the same interval; another seed, another one
+    ci = data["paired_tests"]["classified"]["bootstrap_ci"]
+    for seed, same in ((5, True), (6, False)):
+        again = tmp_path / f"seed{seed}.json"
+        assert invoke(app, PHASE1, "--json", again, "--seed", seed, "--n-bootstrap", 500).exit_code == 0
+        assert (json.loads(again.read_text())["paired_tests"]["classified"]["bootstrap_ci"] == ci) is same
     import hashlib
 
     assert data["run"]["inputs"] == {"phase1_cells.csv": hashlib.sha256(PHASE1.read_bytes()).hexdigest()}
     assert data["run"]["seed"] == 5 and data["run"]["packages"]["scipy"]
     text = md.read_text()
-    assert "| neg_t0 | t0 | 0/20 | 0.0 [0.0, 16.1] | 38.3 | 38.3 | 0.0 (t3) | 0.0 | 100.0 | +40.0 | global collapse |" in text
+    assert ("| neg_t0 | t0 | 0/20 | 0.0 [0.0, 16.1] | 38.3 | 38.3 | 0.0 (t3) | 0.0 | 100.0 | +40.0 "
+            "| global collapse |") in text
     assert "| baseline | 20/20 (100%) | 20/20 (100%) | 20/20 (100%) | 19/20 (95%) |" in text
 
 
@@ -46,7 +82,7 @@ def test_json_to_stdout(app, tmp_path):
     res = invoke(app, PHASE1, "--json", "-", "--n-bootstrap", 100)
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)  # nothing else on stdout
-    assert data["rows"] == json.loads(json.dumps(summarize(read_cells(PHASE1), n_bootstrap=100).to_json()["rows"]))
+    assert_rows_by_hand(data["rows"])
     assert not (tmp_path / "-").exists() and not Path("-").exists()
 
 
