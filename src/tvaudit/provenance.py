@@ -83,6 +83,12 @@ def json_sha256(value: Any) -> str:
     return hashlib.sha256(canonical_json(value).encode()).hexdigest()
 
 
+def hashed_seed(text: str, bits: int = 63) -> int:
+    """A seed that is a function of `text` alone (not of the order things are visited in): the top `bits` bits of
+    the first 8 bytes of its sha256, little-endian. 63 bits fit torch's and every signed 64-bit seed."""
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little") >> (64 - bits)
+
+
 def cpu_kind() -> str:
     """The processor and the vector instruction set ATen computes with, e.g. "AMD EPYC (x86_64, AVX2)": under a
     pinned level (tvaudit.isa) the level's, whatever the CPU's best."""

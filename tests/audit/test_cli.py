@@ -113,8 +113,9 @@ def test_demo_quick_end_to_end(tmp_path):
     """The first-contact path from an empty cache: the quick bank (built on first use) learns, and each row of its
     audit gets the regime its own counts give; the terminal summary reads at 80 columns; a replayed episode
     renders to an MP4 and ends as stored; the report embeds the clips; the bank's weights and the counts tables are
-    the committed reference bits of the instruction level (tvaudit.isa)."""
-    from tvaudit.bank.build import QUICK_SKILLS
+    the committed reference bits of the instruction level (tvaudit.isa); the demo's diagnostics are computed and
+    reported, and `export` writes every stored episode of the same run directory."""
+    from tvaudit.bank.config import QUICK_SKILLS
 
     run = tmp_path / "demo"
     env = {"TVAUDIT_CACHE": str(tmp_path / "cache")}  # empty: the bank is built here
@@ -146,6 +147,15 @@ def test_demo_quick_end_to_end(tmp_path):
     frames = imageio_ffmpeg.read_frames(str(tmp_path / "clip.mp4"))
     meta = next(frames)
     assert meta["size"] == (320, 320) and sum(1 for _ in frames) == replay["frames"] == replay["stored"]["steps"] + 1
+    # the demo's diagnostics, and `export` of its run directory (each a fresh process reading a plan that names them)
+    diagnostics = json.loads((run / "diagnostics.json").read_text())
+    assert {"energy", "interference"} <= set(diagnostics) and summary["diagnostics"] == diagnostics
+    assert "## Diagnostics: energy concentration" in (run / "report.md").read_text()
+    cli("export", run, "-o", tmp_path / "episodes.jsonl", env=env)
+    exported = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert len(exported) == summary["run"]["episodes_stored"]
+    assert {(e["skill"], e["init_index"]) for e in exported if "baseline" in e["labels"]} >= \
+        {(s, k) for s in skills for k in range(5)}
     # the report's clips
     cli("report", run, "--clips", env=env)
     clips = json.loads((run / "clips" / "clips.json").read_text())

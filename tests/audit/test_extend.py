@@ -6,7 +6,8 @@ import json
 from audit.test_audit import plan_dict
 from audit.test_cli import cli, write_plan
 from tvaudit.audit.plan import parse_plan
-from tvaudit.cli.audit_cmd import default_executor, demo_plan
+from tvaudit.cli.audit_cmd import demo_plan
+from tvaudit.pipeline import default_executor
 from tvaudit.rollout.store import ResultsStore
 
 

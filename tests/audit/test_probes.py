@@ -5,14 +5,15 @@ import math
 
 import pytest
 import torch
+from rollout.pointmass import expected_success
 from safetensors.torch import save_file
 
 from audit.test_audit import SKILLS, plan_dict, read_cells
-from rollout.pointmass import expected_success
 from tvaudit.audit.plan import parse_plan
 from tvaudit.audit.runner import Audit
 from tvaudit.errors import TvauditError
 from tvaudit.rollout.store import ResultsStore
+from tvaudit.stats import Thresholds
 
 # extra task vectors of s0 (own drop, leak on every other gain), named as the plan's sources name them
 VARIANTS = {
@@ -144,8 +145,8 @@ def test_a_sweep_point_without_trials_leaves_the_suppression_alpha_undetermined(
     def pt(a, sr):
         return {"alpha": a, "sr": sr}
 
-    assert suppression_alpha([pt(1.0, 0.0), pt(0.5, 40.0)], 20) == (1.0, False)  # by alpha, not by order
-    assert suppression_alpha([pt(0.5, 20.0), pt(1.0, 0.0)], 20) == (0.5, False)  # at the threshold counts
-    assert suppression_alpha([pt(0.5, None), pt(1.0, 0.0)], 20) == (None, True)  # 0.5 unknown: not "1.0"
-    assert suppression_alpha([pt(0.5, 0.0), pt(1.0, None)], 20) == (0.5, False)
-    assert suppression_alpha([pt(0.5, 90.0)], 20) == (None, False)
+    assert suppression_alpha([pt(1.0, 0.0), pt(0.5, 40.0)], Thresholds()) == (1.0, False)  # by alpha, not by order
+    assert suppression_alpha([pt(0.5, 20.0), pt(1.0, 0.0)], Thresholds()) == (0.5, False)  # at the threshold counts
+    assert suppression_alpha([pt(0.5, None), pt(1.0, 0.0)], Thresholds()) == (None, True)  # 0.5 unknown: not "1.0"
+    assert suppression_alpha([pt(0.5, 0.0), pt(1.0, None)], Thresholds()) == (0.5, False)
+    assert suppression_alpha([pt(0.5, 90.0)], Thresholds()) == (None, False)

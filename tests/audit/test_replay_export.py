@@ -130,7 +130,7 @@ def test_replay_export_and_load_plan_know_the_diagnostic_kinds_in_a_fresh_proces
     from tvaudit.cli.audit_cmd import demo_plan
     from tvaudit.rollout.store import ResultsStore
 
-    plan = demo_plan(False).model_dump(mode="json")  # the full demo's: the quick one has no diagnostics
+    plan = demo_plan(False).model_dump(mode="json")  # the full demo's: every diagnostic kind
     assert {"alignment", "cka", "energy"} <= {e["kind"] for e in plan["entries"]}
     run = tmp_path / "run"
     with ResultsStore(run / "store.sqlite") as store:

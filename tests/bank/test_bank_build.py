@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
-from statsmodels.stats.proportion import proportion_confint
 from typer.testing import CliRunner
 
 from tvaudit.bank import BankConfig, build_bank, evaluate_bank, load_bank, open_bank
 from tvaudit.bank import build as build_mod
+from tvaudit.bank import config as config_mod
 from tvaudit.errors import TvauditError
 from tvaudit.policies.embedded import load_net
 
@@ -85,7 +85,7 @@ def test_policies_and_weights_keys(tiny):
 @pytest.mark.slow
 def test_second_build_is_a_no_op_and_damage_is_rebuilt(tiny, cache, monkeypatch):
     monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
-    monkeypatch.setattr(build_mod._Builder, "run", lambda self, workers: pytest.fail("rebuilt a cached bank"))
+    monkeypatch.setattr(build_mod.Builder, "run", lambda self, workers: pytest.fail("rebuilt a cached bank"))
     again = build_bank(config=BankConfig.tiny())
     assert again.root == tiny.root and again.manifest == tiny.manifest
     assert load_bank(config=BankConfig.tiny()).root == tiny.root
@@ -133,7 +133,7 @@ def test_banks_of_one_head_share_theta_base(tiny, cache, tmp_path, monkeypatch):
     for key in ("demos", "embeddings", "loss", "dagger_success"):
         assert alone.manifest[key] == button.manifest[key]
     # another base recipe is another theta_base; a damaged shared one is trained again, and replaced
-    assert build_mod.base_key(BankConfig.tiny().model_copy(update={"base_steps": 21}), ["door-close", "reach-wall"]) \
+    assert config_mod.base_key(BankConfig.tiny().model_copy(update={"base_steps": 21}), ["door-close", "reach-wall"]) \
         != tiny.manifest["base_shared"].removeprefix("l1-")
     monkeypatch.setenv("TVAUDIT_CACHE", str(cache))
     (shared / "base.safetensors").write_bytes(b"damaged")
@@ -153,8 +153,7 @@ def test_eval_rows_and_wilson(tiny):
         z = 1.959963984540054  # Wilson by hand
         p, n = r.successes / r.trials, r.trials
         centre, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-        assert r.ci_low == pytest.approx(max(0, centre - half)) and r.ci_high == pytest.approx(min(1, centre + half))
-        assert (r.ci_low, r.ci_high) == pytest.approx(proportion_confint(r.successes, r.trials, method="wilson"))
+        assert r.ci == pytest.approx((100 * max(0, centre - half), 100 * min(1, centre + half)))  # percent, clamped
 
 
 @pytest.mark.slow
@@ -245,7 +244,7 @@ def test_every_preset_is_a_plan_choice():
     from typing import get_args
 
     from tvaudit.audit.plan import BankSource
-    from tvaudit.bank.build import PRESETS, QUICK_SKILLS
+    from tvaudit.bank.config import PRESETS, QUICK_SKILLS
 
     assert set(get_args(BankSource.model_fields["config"].annotation)) == set(PRESETS)
     assert PRESETS["default"]("mt10", "l1", "multitask") == BankConfig()  # the full bank's key is unchanged

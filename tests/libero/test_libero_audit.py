@@ -11,9 +11,9 @@ from safetensors.torch import save_file
 
 from tvaudit.audit.plan import parse_plan
 from tvaudit.audit.replay import ReplayRun
-from tvaudit.audit.runner import run_audit
-from tvaudit.errors import TvauditError
 from tvaudit.audit.runtimes import served_runtime
+from tvaudit.errors import TvauditError
+from tvaudit.pipeline import run_audit
 from tvaudit.policies.client import RemotePolicy
 from tvaudit.policies.server import PolicyServer
 

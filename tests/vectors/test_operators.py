@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from tvaudit.vectors import edit_to_file, parse_spec
-from tvaudit.vectors.dare import derive_seed
+from tvaudit.vectors.registry import derive_seed
 
 from .conftest import INT_KEY, goal_dtypes, load_f32, np_edit
 

@@ -21,6 +21,7 @@ from tvaudit.audit.replay import Replay, ReplayRun, describe
 from tvaudit.errors import TvauditError
 from tvaudit.files import write_json
 from tvaudit.stats.schema import RowSummary, Summary
+from tvaudit.stats.taxonomy import SEPARATION
 
 CLIP_DIR = "clips"
 CLIP_SIZE, CLIP_EVERY, CLIP_FPS = 192, 2, 40  # every other step at 40 fps: real time for Meta-World
@@ -37,7 +38,7 @@ class ClipChoice:
 
 def chosen_row(summary: Summary) -> RowSummary | None:
     rows = [r for r in summary.rows if r.target and r.sel is not None]
-    for wanted in (lambda r: r.regime == "separation", lambda r: r.regime is not None):
+    for wanted in (lambda r: r.regime == SEPARATION, lambda r: r.regime is not None):
         candidates = [r for r in rows if wanted(r)]
         if candidates:
             return max(candidates, key=lambda r: (r.sel, -rows.index(r)))

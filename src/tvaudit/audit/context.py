@@ -16,7 +16,7 @@ from tvaudit.envs.base import Suite
 from tvaudit.errors import TvauditError
 from tvaudit.provenance import canonical_json
 from tvaudit.rollout.conditions import Condition, FileHasher, make_condition
-from tvaudit.stats import Cell, Thresholds, success_rate, wilson_interval
+from tvaudit.stats import Cell, Thresholds, cell_counts, success_rate
 from tvaudit.vectors.spec import PATH_FIELDS, parse_spec
 
 if TYPE_CHECKING:
@@ -132,9 +132,14 @@ class Context:
                 out.append(Cell(p.label, p.target, skill, c.successes, c.trials))
         return out
 
+    def cell(self, p: Planned, skill: str) -> dict[str, Any]:
+        """`skill` under `p` as summary.json writes a cell (stats.cell_counts)."""
+        c = self.count(p, skill)
+        return cell_counts(c.successes, c.trials)
+
     def cell_counts(self, p: Planned) -> dict[str, dict[str, Any]]:
-        return {c.task: {"successes": c.successes, "trials": c.trials, "sr": success_rate(c.successes, c.trials),
-                         "ci": list(wilson_interval(c.successes, c.trials))} for c in self.cells(p)}
+        """Every evaluated skill of `p` with a trial, as summary.json writes a cell."""
+        return {c.task: cell_counts(c.successes, c.trials) for c in self.cells(p)}
 
     def probe_summary(self, p: Planned) -> dict[str, Any]:
         cond = self.bind(p)

@@ -13,11 +13,12 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from tvaudit.audit.runner import STORE, stored_plan
+from tvaudit.audit.runner import stored_plan
 from tvaudit.envs.base import HELDOUT_SPLIT, SELECTION_SPLIT
 from tvaudit.errors import TvauditError
 from tvaudit.files import atomic_open, atomic_path
 from tvaudit.rollout.store import ResultsStore
+from tvaudit.rundir import STORE, SUMMARY
 
 FORMATS = ("jsonl", "parquet")
 
@@ -28,7 +29,7 @@ def split_of(init_index: int) -> str:
 
 def condition_labels(run_dir: Path) -> dict[str, list[str]]:
     """condition id -> every label the run's entries gave it (summary.json's record), if the summary exists."""
-    path = run_dir / "summary.json"
+    path = run_dir / SUMMARY
     if not path.exists():
         return {}
     try:

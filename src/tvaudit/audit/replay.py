@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from tvaudit.audit.export import condition_labels
-from tvaudit.audit.runner import STORE, stored_plan
+from tvaudit.audit.runner import stored_plan
 from tvaudit.audit.sources import resolve_sources
 from tvaudit.envs.base import ClosedLoopEnv
 from tvaudit.errors import TvauditError
@@ -32,6 +32,7 @@ from tvaudit.rollout.episodes import Episode, run_episodes
 from tvaudit.rollout.lockstep import EpisodeOutcome
 from tvaudit.rollout.runtime import Runtime
 from tvaudit.rollout.store import ConditionRow, EpisodeRecord, ResultsStore
+from tvaudit.rundir import STORE
 from tvaudit.vectors.spec import parse_spec
 
 DEFAULT_SIZE = 320

@@ -27,11 +27,10 @@ from tvaudit import isa
 from tvaudit.audit.context import Binder, Context
 from tvaudit.audit.counts import CountsView
 from tvaudit.audit.kinds.base import Planned
-from tvaudit.audit.kinds.matrix import MATRIX_TABLE
 from tvaudit.audit.plan import AuditPlan, parse_plan, plan_diff
 from tvaudit.audit.planner import missing, plan_round, requests
 from tvaudit.audit.sources import Sources, resolve_sources
-from tvaudit.audit.writer import SUMMARY, build_summary, report_sections, table_cells, write_outputs
+from tvaudit.audit.writer import build_summary, report_sections, table_cells, write_outputs
 from tvaudit.bank.removal import CachedOnly, Trainer
 from tvaudit.envs.base import Skill, Suite
 from tvaudit.errors import TvauditError, closest
@@ -40,9 +39,8 @@ from tvaudit.rollout.engine import Engine, Progress
 from tvaudit.rollout.executors import EXECUTORS, Executor, make_executor
 from tvaudit.rollout.runtime import Runtime, check_compatible
 from tvaudit.rollout.store import ResultsStore
+from tvaudit.rundir import CELLS, STORE, SUMMARY
 from tvaudit.stats import Summary
-
-STORE = "store.sqlite"
 
 
 def validate(plan: AuditPlan, src: Sources, runtime: Runtime) -> list[str]:
@@ -244,10 +242,6 @@ class Audit:
         }
 
 
-def run_audit(plan: AuditPlan, run_dir: str | Path, **kw: Any) -> Summary:
-    return Audit(plan, run_dir, **kw).run()
-
-
 def stored_plan(run_dir: str | Path) -> AuditPlan:
     """The plan recorded in a run directory's store (for `tvaudit resume`)."""
     path = Path(run_dir) / STORE
@@ -312,8 +306,9 @@ def checked_summary(run_dir: Path) -> Summary:
     from tvaudit.report import load_summary
 
     resume = f"`tvaudit resume {run_dir}` rewrites the outputs from the store"
-    if not (run_dir / MATRIX_TABLE).exists():
-        raise TvauditError(f"{run_dir} has a store but no {MATRIX_TABLE} yet (the run was interrupted); {resume}")
+    for name in (CELLS, SUMMARY):
+        if not (run_dir / name).exists():
+            raise TvauditError(f"{run_dir} has a store but no {name} (the run is unfinished); {resume}")
     try:
         ctx = AuditRun.open(run_dir).context
     except TvauditError as e:

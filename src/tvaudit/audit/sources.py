@@ -36,7 +36,7 @@ def open_bank(suite: str, config: str = "default", head: str | None = None, log=
     """The embedded benchmark's bank for `suite`: built on first use (minutes), then read from the cache
     (build False: only read; a missing bank is an error)."""
     from tvaudit.bank import build_bank, load_bank
-    from tvaudit.bank.build import PRESETS
+    from tvaudit.bank.config import PRESETS
 
     cfg = PRESETS[config](suite, head or "l1", "multitask")
     if not build:
@@ -48,14 +48,16 @@ def resolve_sources(plan: AuditPlan, log=None, torch_threads: int | None = None,
     """Files of the plan's source; a bank is built here (in the driver), so workers only load theta_goal.
     torch_threads: intra-op threads of every rollout worker while it runs episodes."""
     if plan.bank is not None:
-        from tvaudit.audit.kinds.variant_probe import bank_variant_vectors
-
         bank = open_bank(plan.suite, plan.bank.config, plan.bank.head, log, build)
         runtime = RuntimeSpec("tvaudit.audit.runtimes:checkpoint_runtime",
                               {"backend": plan.backend, "suite": plan.suite, "goal": str(bank.goal)},
                               torch_threads=torch_threads)
         vectors = {s: Path(p) for s, p in bank.vectors.items()}
-        vectors.update(bank_variant_vectors(plan, bank, log, build))  # the seed / rank probes' retrained experts
+        wanted = [v for entry in plan.entries for v in entry.bank_variants(plan, bank.skills)]
+        if wanted:  # the retrained experts some entries negate (the seed / rank probes)
+            from tvaudit.bank.variants import variant_vectors
+
+            vectors.update(variant_vectors(bank, wanted, build=build, log=log))
         return Sources(runtime, Path(bank.goal), Path(bank.base), vectors, list(bank.skills))
     ck = plan.checkpoints
     assert ck is not None  # the plan validator guarantees a source

@@ -17,12 +17,9 @@ and that no run directory holds another plan. Rerunning the same study resumes i
 
 from __future__ import annotations
 
-import multiprocessing
-import os
 import resource
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -32,8 +29,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from tvaudit.audit.kinds.base import Seed, Trials
 from tvaudit.audit.plan import AuditPlan, RunName, _yaml_line, parse_plan, read_yaml
-from tvaudit.audit.runner import STORE, Audit, report_run
+from tvaudit.audit.runner import Audit, report_run
 from tvaudit.audit.sources import resolve_sources
+from tvaudit.audit.writer import study_sections
 from tvaudit.bank import BankConfig
 from tvaudit.envs.metaworld import MetaWorldBackend
 from tvaudit.errors import TvauditError
@@ -41,8 +39,9 @@ from tvaudit.files import write_json
 from tvaudit.policies.embedded import PolicyConfig
 from tvaudit.provenance import package_versions
 from tvaudit.report.study import STUDY_JSON, STUDY_SCHEMA, read_study_json, write_study_report
-from tvaudit.rollout.executors import _exit_with
+from tvaudit.rollout.pool import close_pool, spawn_pool
 from tvaudit.rollout.store import ResultsStore
+from tvaudit.rundir import STORE
 from tvaudit.stats.tally import tally_row
 from tvaudit.stats.taxonomy import Thresholds
 
@@ -173,7 +172,7 @@ class Study:
                            "audit_wall_s: its audit's wall time after that (the audits run beside the builds of later "
                            "pairs); cpu_s: user + sys of the whole study, every process included"})
         write_json(study_dir / STUDY_JSON, study)
-        write_study_report(study_dir)
+        write_study_report(study_dir, study_sections)
         return study
 
 
@@ -192,8 +191,7 @@ class _Preparation:
     variants, cached, so the audit finds them."""
 
     def __init__(self, plan: StudyPlan, n: int, log: Callable[[str], None]):
-        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_exit_with,
-                                         initargs=(os.getpid(),))
+        self._pool = spawn_pool(1)
         self._futures = [self._pool.submit(_prepare, plan.model_dump(mode="json"), k) for k in range(n)]
         self._log = log
         log(f"building the banks and expert variants of {n} pairs in the background, pair after pair")
@@ -206,10 +204,8 @@ class _Preparation:
         return self
 
     def __exit__(self, *exc) -> None:
-        if exc[0] is not None:  # a failure or an interrupt: the build under way is stopped (a bank is cached only
-            for process in list(self._pool._processes.values()):  # once complete); no public terminate before 3.14
-                process.terminate()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        # a failure or an interrupt: the build under way is stopped (a bank is cached only once complete)
+        close_pool(self._pool, terminate=exc[0] is not None)
 
 
 def _cpu_s() -> float:
@@ -255,4 +251,4 @@ def report_study(study_dir: str | Path) -> Path:
     study = read_study_json(study_dir / STUDY_JSON, finished=True)
     for pair in study["pairs"]:
         report_run(study_dir / pair["run_dir"])
-    return write_study_report(study_dir)
+    return write_study_report(study_dir, study_sections)

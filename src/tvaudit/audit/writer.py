@@ -10,28 +10,29 @@ episodes (never trials) and the run's provenance. Everything is rewritten on eve
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel
+
 from tvaudit.audit.context import Context
 from tvaudit.audit.kinds import KINDS, load_plugins
-from tvaudit.audit.kinds.base import Planned
-from tvaudit.audit.kinds.matrix import MATRIX_TABLE
+from tvaudit.audit.kinds.base import Entry, Planned
 from tvaudit.files import write_json
+from tvaudit.rundir import CELLS, SUMMARY
 from tvaudit.stats import Cell, Summary, summarize, write_cells
-
-SUMMARY = "summary.json"
 
 
 def table_cells(ctx: Context) -> dict[str, list[Cell]]:
     """Counts table name -> its cells, baseline first (cells.csv always, the others where entries write them)."""
-    groups: dict[str, list[Planned]] = {MATRIX_TABLE: []}
+    groups: dict[str, list[Planned]] = {CELLS: []}
     for entry in ctx.plan.entries:
         for name, p in entry.tables(ctx):
             groups.setdefault(name, []).append(p)
     tables = {}
     for name, items in groups.items():
-        if not items and name != MATRIX_TABLE:
+        if not items and name != CELLS:
             continue
         indices = items[0].indices if items else ctx.selection
         assert all(p.indices == indices for p in items), f"{name} mixes init-index splits"
@@ -43,6 +44,20 @@ def table_cells(ctx: Context) -> dict[str, list[Cell]]:
                     cells.append(c)
         tables[name] = cells
     return tables
+
+
+def section_json(entry: Entry, sections: dict[str, Any]) -> dict[str, Any]:
+    """`entry.summarize`'s sections as JSON; the section under the kind's own name checked against its
+    `section_model` first, so a kind that declares one cannot write another shape."""
+    model = type(entry).section_model
+    out = {}
+    for key, value in sections.items():
+        if isinstance(value, BaseModel):
+            value = value.model_dump(mode="json")
+        if model is not None and key == entry.own_section():
+            value = model.model_validate(value).model_dump(mode="json")
+        out[key] = value
+    return out
 
 
 def _merge(into: dict[str, Any], section: dict[str, Any]) -> None:
@@ -72,10 +87,10 @@ def build_summary(ctx: Context, tables: dict[str, list[Cell]], items: list[Plann
     errored: dict[tuple[str, str], list[str]] = {}
     for e in errored_episodes(ctx, items):
         errored.setdefault((e["label"], e["skill"]), []).append(f"init {e['init_index']} seed {e['seed']}: {e['error']}")
-    data = summarize(tables[MATRIX_TABLE], thresholds=ctx.thresholds, seed=ctx.plan.seeds[0],
+    data = summarize(tables[CELLS], thresholds=ctx.thresholds, seed=ctx.plan.seeds[0],
                      errored=errored).to_json()
     for entry in ctx.plan.entries:
-        _merge(data, entry.summarize(ctx))
+        _merge(data, section_json(entry, entry.summarize(ctx)))
     data["errors"] = errored_episodes(ctx, items)
     data["run"] = run
     return Summary.model_validate(data)
@@ -95,3 +110,9 @@ def report_sections(summary: Summary) -> list:
     """The report sections of every registered entry kind (each reads its own summary section)."""
     load_plugins()
     return [s for kind in KINDS.values() for s in kind.report_sections(summary)]
+
+
+def study_sections(pairs: Sequence[tuple[str, Summary]]) -> list:
+    """The sections every registered entry kind adds to a study's combined report, from every pair's summary."""
+    load_plugins()
+    return [s for kind in KINDS.values() if (s := kind.study_section(pairs)) is not None]

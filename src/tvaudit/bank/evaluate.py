@@ -13,13 +13,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from statsmodels.stats.proportion import proportion_confint
 
-from tvaudit.bank.build import Bank
+from tvaudit.bank.bank import Bank
 from tvaudit.envs.base import SELECTION_SPLIT
 from tvaudit.envs.metaworld import MetaWorldBackend
 from tvaudit.policies.base import Policy
 from tvaudit.rollout.episodes import Episode, run_episodes
+from tvaudit.stats import wilson_interval
 
 
 @dataclass(frozen=True)
@@ -28,14 +28,13 @@ class EvalRow:
     skill: str
     successes: int
     trials: int
-    ci_low: float  # Wilson 95%, as a fraction
-    ci_high: float
+    ci: tuple[float, float] | None  # Wilson 95%, in percent as the summary's cells (None without a trial)
     mean_steps: float
     max_steps: int
 
     @property
-    def rate(self) -> float:
-        return self.successes / self.trials
+    def rate(self) -> float | None:
+        return self.successes / self.trials if self.trials else None
 
 
 def rollout_counts(backend: MetaWorldBackend, suite: str, skills: Sequence[str], policy: Policy,
@@ -52,8 +51,7 @@ def rollout_counts(backend: MetaWorldBackend, suite: str, skills: Sequence[str],
 
 def _row(model: str, skill: str, counts: tuple[int, int, float], max_steps: int) -> EvalRow:
     x, n, steps = counts
-    lo, hi = proportion_confint(x, n, alpha=0.05, method="wilson") if n else (float("nan"), float("nan"))
-    return EvalRow(model, skill, x, n, float(lo), float(hi), steps, max_steps)
+    return EvalRow(model, skill, x, n, wilson_interval(x, n) if n else None, steps, max_steps)
 
 
 def evaluate_bank(bank: Bank, init_indices: Sequence[int] = SELECTION_SPLIT, models: Sequence[str] = ("goal", "base", "experts"),

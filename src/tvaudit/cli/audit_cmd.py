@@ -35,7 +35,7 @@ ClipsOpt = Annotated[bool, typer.Option("--clips", help="Also replay and render 
                                                        "the report (clips/).")]
 
 
-# The demo's diagnostics (issue 13): every probe with its defaults, and five edit paths restricted to the VLM
+# The demo's diagnostics: every probe with its defaults, and five edit paths restricted to the VLM
 # weights as in the paper's path figure (their conditions are then not the sweep's, so cells.csv, sweep.csv and
 # heldout.csv keep their bytes), on 4 beta points and 10 init indices per point: 600 more episodes.
 DEMO_DIAGNOSTICS = [{"kind": k} for k in ("alignment", "calibration", "cka", "sharpness", "interference",
@@ -43,10 +43,14 @@ DEMO_DIAGNOSTICS = [{"kind": k} for k in ("alignment", "calibration", "cka", "sh
     {"kind": "path", "components": ["vlm"], "betas": [0.0, 0.5, 1.0, 1.5], "trials": 10}]
 
 
+QUICK_DIAGNOSTICS = [{"kind": "energy"}, {"kind": "interference"}]
+
+
 def demo_plan(quick: bool):
     """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out, the
     removal baselines on the first separation row (E1, at N = 2000) and the relearning probe on it, and the
-    diagnostics (the quick demo leaves out all but the first three)."""
+    diagnostics. The quick demo keeps the first three and the diagnostics that read only the weights and the matrix
+    (energy, interference): seconds, and its run directory has what the full demo's has."""
     from tvaudit.audit.plan import parse_plan
 
     entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"},
@@ -55,15 +59,10 @@ def demo_plan(quick: bool):
         return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "quick"}, "trials": 5,
                            "heldout_trials": 5, "entries": [{"kind": "matrix"},
                                                             {"kind": "sweep", "alphas": [0.5, 1.0, 1.5]},
-                                                            {"kind": "heldout"}]}, "demo --quick")
+                                                            {"kind": "heldout"}, *QUICK_DIAGNOSTICS]},
+                          "demo --quick")
     return parse_plan({"name": "demo", "suite": "mt10", "bank": {"config": "default"}, "trials": 20,
                        "heldout_trials": 20, "entries": entries}, "demo")
-
-
-def default_executor(plan) -> str:
-    """The demo's choice: the audit is simulator-bound and its episodes independent, so one process per core
-    (the results are the same on every executor); a custom runtime's policy may be one served process."""
-    return "local" if plan.runtime is not None else "process"
 
 
 def dim_log(console: Console) -> Callable[[str], None]:
@@ -96,50 +95,45 @@ def _clips(run_dir: Path, summary, err: Console) -> None:
 
 def _run(plan, run_dir: Path, executor: str | None, workers: int | None, address: str | None, threads: int,
          as_json: bool, extend: bool = False, clips: bool = False) -> None:
-    from tvaudit.audit.runner import Audit, check_executor, report_run
-    from tvaudit.cli.diagnose_cmd import run_diagnostics
+    from tvaudit.audit.runner import check_executor
+    from tvaudit.cli.diagnose_cmd import DiagnoseBar
     from tvaudit.cli.progress import RoundProgress
     from tvaudit.cli.terminal import print_summary
-    from tvaudit.diagnostics.run import check_before_audit
+    from tvaudit.pipeline import default_executor, run_audit
     from tvaudit.rollout.store import ResultsStore
+    from tvaudit.rundir import STORE
 
     err, out = Console(stderr=True, soft_wrap=True), Console()
     t0 = time.perf_counter()
     executor = executor or default_executor(plan)
-    log = dim_log(err)
     check_executor(executor, workers)
     err.print(f"[bold]audit[/] {escape(plan.name)} -> {escape(str(run_dir))} ({executor} executor)", highlight=False)
     err.print("preparing: the bank (built on first use), the policy, the plan's checks", highlight=False)
-    diagnosed = check_before_audit(plan, log)  # a bad layer or component fails before any rollout
-    progress = RoundProgress(err)
-    # when diagnostics run, the report waits for their sections
-    audit = Audit(plan, run_dir, executor, workers, address, on_progress=progress, report=not diagnosed, log=log,
-                  torch_threads=threads, extend=extend)
+    progress, diagnosing = RoundProgress(err), DiagnoseBar(err)
     trained = _ConsoleLog(err)  # what the removal / relearning kinds train, as they train it
     logging.getLogger("tvaudit.training").addHandler(trained)
     logging.getLogger("tvaudit.training").setLevel(logging.INFO)
     try:
-        summary = audit.run()
+        summary = run_audit(plan, run_dir, executor, workers, address, threads, extend, on_progress=progress,
+                            on_diagnose=diagnosing, log=dim_log(err))
     except KeyboardInterrupt:
         progress.close()
+        diagnosing.close()
+        if diagnosing.started:
+            err.print(f"\n[yellow]interrupted[/] in the diagnostics (finished probes are stored); continue "
+                      f"with `tvaudit diagnose {run_dir}`", highlight=False)
+            sys.exit(130)
         n = 0
-        if (run_dir / "store.sqlite").exists():
-            with ResultsStore(run_dir / "store.sqlite") as store:
+        if (run_dir / STORE).exists():
+            with ResultsStore(run_dir / STORE) as store:
                 n = store.count()
-        err.print(f"\n[yellow]interrupted[/]: {n} episodes are stored in {run_dir / 'store.sqlite'}; "
+        err.print(f"\n[yellow]interrupted[/]: {n} episodes are stored in {run_dir / STORE}; "
                   f"continue with `tvaudit resume {run_dir}`", highlight=False)
         sys.exit(130)
     finally:
         progress.close()
+        diagnosing.close()
         logging.getLogger("tvaudit.training").removeHandler(trained)
-    if diagnosed:
-        try:
-            run_diagnostics(run_dir, err, defaults=False)
-        except KeyboardInterrupt:
-            err.print(f"\n[yellow]interrupted[/] in the diagnostics (finished probes are stored); continue "
-                      f"with `tvaudit diagnose {run_dir}`", highlight=False)
-            sys.exit(130)
-        report_run(run_dir)
     if clips:
         _clips(run_dir, summary, err)
     if as_json:

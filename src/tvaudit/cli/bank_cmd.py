@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.cli.help import BANK
+from tvaudit.cli.terminal import plain_table, print_legend, short_labels
 from tvaudit.errors import TvauditError
 from tvaudit.files import write_json
 
@@ -25,7 +26,7 @@ DirOpt = Annotated[Optional[Path], typer.Option("--bank-dir", help="Use the bank
 
 def _config(suite: str, head: str, goal: str, config: str):
     from tvaudit.bank import resolve_config
-    from tvaudit.bank.build import PRESETS
+    from tvaudit.bank.config import PRESETS
 
     if head not in ("l1", "discrete", "flow"):
         raise TvauditError(f"--head {head!r}: choose l1, discrete or flow")
@@ -57,6 +58,68 @@ def build(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multi
     typer.echo(str(bank.root))
 
 
+MODELS = ("goal", "base", "expert")
+EVAL_LEGEND = ("x/n [95% Wilson interval, %]: no-edit successes of theta_goal, theta_base and each skill's expert on "
+               "its own skill; mean: the mean rate over the skills")
+
+
+def _cell(r, fold: str) -> str:
+    """One model on one skill: x/n, its rate (fold "rate") and the Wilson interval in percent, on one line or, folded
+    ("two lines"), the interval under x/n."""
+    if r is None:
+        return "-"
+    if not r.trials:
+        return "0/0"
+    xn, ci = f"{r.successes}/{r.trials}", f"[{r.ci[0]:.0f}, {r.ci[1]:.0f}]"
+    if fold == "rate":
+        return f"{xn} {100 * r.successes / r.trials:.0f}% {ci}"
+    return f"{xn} {ci}" if fold == "one line" else f"{xn}\n{ci}"
+
+
+def _means(rows) -> list[str]:
+    out = []
+    for m in MODELS:
+        rates = [r.successes / r.trials for r in rows if r.model == m and r.trials]
+        out.append(f"{100 * sum(rates) / len(rates):.1f}%" if rates else "-")
+    return out
+
+
+def eval_table(rows, skills, title: str, width: int) -> tuple[Table, dict[str, str]]:
+    """The no-edit table of `bank eval` (rows: `tvaudit.bank.EvalRow`s) and its skill labels, fitted to `width`
+    columns the way the audit summary is. In order, the first that fits: x/n, rate and interval per model with the
+    full skill names; the same without the rate (x/n says it); distinct abbreviations of the names, which the
+    legend resolves; the interval under x/n. Nothing is wrapped by the console or cut with an ellipsis."""
+    by = {(r.model, r.skill): r for r in rows}
+
+    def table(labels: dict[str, str], fold: str) -> Table:
+        body = [[labels[s], *(_cell(by.get((m, s)), fold) for m in MODELS)] for s in skills]
+        out = plain_table((["skill", *MODELS], [*body, ["mean", *_means(rows)]]), title)
+        out.show_lines = fold == "two lines"  # a blank line between the two-line rows
+        return out
+
+    def wide(t: Table) -> int:
+        return Console(width=10**4).measure(t).maximum
+
+    full = {s: s for s in skills}
+    for fold in ("rate", "one line"):
+        if wide(t := table(full, fold)) <= width:
+            return t, full
+    for fold in ("one line", "two lines"):
+        room = width - wide(table({s: "" for s in skills}, fold)) + len("skill")
+        labels = short_labels(skills, max(room, 4))
+        if wide(t := table(labels, fold)) <= width or fold == "two lines":
+            return t, labels
+    raise AssertionError("unreachable")
+
+
+def print_eval(rows, skills, title: str, console: Console) -> None:
+    """`eval_table` at the console's width, the legend of any abbreviated skill and of the cells."""
+    table, labels = eval_table(rows, skills, title, console.width)
+    console.print(table)
+    print_legend(labels, console)
+    console.print(EVAL_LEGEND, highlight=False, markup=False, style="dim")
+
+
 def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", config: ConfigOpt = "default",
              bank_dir: DirOpt = None,
              indices: Annotated[str, typer.Option("--indices", help="Init indices a-b (inclusive); default the selection split.")] = "0-19",
@@ -73,21 +136,9 @@ def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "mu
     if json_out is not None and json_out.exists():
         raise TvauditError(f"{json_out} already exists; remove it or choose another --json path")
     bank = _bank(suite, head, goal, config, bank_dir)
-    console = Console()
     rows = evaluate_bank(bank, range(lo, hi + 1), log=lambda m: Console(stderr=True).print(m, highlight=False, markup=False))
-    table = Table(title=f"{bank.root.name}: no-edit success, init indices {lo}-{hi}, max {rows[0].max_steps} steps", title_justify="left")
-    for col in ("skill", "goal", "base", "expert (own skill)"):
-        table.add_column(col, justify="left" if col == "skill" else "right")
-    by = {(r.model, r.skill): r for r in rows}
-    for skill in bank.skills:
-        cells = []
-        for model in ("goal", "base", "expert"):
-            r = by.get((model, skill))
-            cells.append("-" if r is None else f"{r.successes}/{r.trials}  {100 * r.rate:.0f}% [{100 * r.ci_low:.0f}, {100 * r.ci_high:.0f}]")
-        table.add_row(skill, *cells)
-    means = [f"{100 * sum(r.rate for r in rows if r.model == m) / max(1, sum(r.model == m for r in rows)):.1f}%" for m in ("goal", "base", "expert")]
-    table.add_row("[bold]mean[/]", *means)
-    console.print(table)
+    print_eval(rows, bank.skills, f"{bank.root.name}: init indices {lo}-{hi}, max {rows[0].max_steps} steps",
+               Console())
     if json_out is not None:
         write_json(json_out, [{**r.__dict__, "rate": r.rate} for r in rows])
 

@@ -19,24 +19,31 @@ from tvaudit.cli.help import AUDIT
 
 
 class DiagnoseBar:
-    """A rich progress bar per probe: steps done / to do."""
+    """A rich progress bar per probe: steps done / to do; drawn from the first probe's first step on."""
 
     def __init__(self, console: Console):
         self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                                  TimeElapsedColumn(), console=console)
         self.tasks: dict[str, int] = {}
+        self.started = False
 
     def __call__(self, probe: str, done: int, total: int) -> None:
+        if not self.started:
+            self.progress.start()
+            self.started = True
         if probe not in self.tasks:
             self.tasks[probe] = self.progress.add_task(f"diagnostics: {probe}", total=max(total, 1))
         self.progress.update(self.tasks[probe], completed=done)
 
+    def close(self) -> None:
+        if self.started:
+            self.progress.stop()
+
     def __enter__(self):
-        self.progress.start()
         return self
 
     def __exit__(self, *exc):
-        self.progress.stop()
+        self.close()
 
 
 def run_diagnostics(run_dir: Path, console: Console, defaults: bool, force: bool = False) -> dict:

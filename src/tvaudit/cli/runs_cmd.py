@@ -17,8 +17,8 @@ from tvaudit.files import check_output
 
 def store_files(run_dir: Path) -> list[Path]:
     """A run's store and its SQLite companions: never an output."""
-    from tvaudit.audit.runner import STORE
     from tvaudit.rollout.store import sqlite_files
+    from tvaudit.rundir import STORE
 
     return sqlite_files(run_dir / STORE)
 

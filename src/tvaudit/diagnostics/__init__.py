@@ -6,8 +6,10 @@ inside, plus the plan entry that runs it: alignment score (`alignment`), its cal
 the audit's outcomes (`calibration`), layerwise linear CKA (`cka`), sampled perturbation
 sensitivity (`sharpness`), the interference graph and cosine geometry (`interference`), open-loop
 action agreement (`action_agreement`), energy concentration (`energy`), and the teacher-forced loss
-along the `path` entry's edit paths (`paths`). Importing this package registers the entry kinds;
-`diagnose(run_dir)` computes a run's diagnostics into diagnostics.json.
+along the `path` entry's edit paths (`paths`). Each probe declares what it reads, which probes'
+results it reads (they run first) and whether it runs by default (diagnostics.base). Importing this
+package registers the probes (the `tvaudit.kinds` entry point does it for every plan); `diagnose(run_dir)`
+computes a run's diagnostics into diagnostics.json.
 """
 
 # Importing a probe module registers its entry kind; the report lists their sections in this order.
@@ -18,6 +20,7 @@ from tvaudit.diagnostics import sharpness  # noqa: F401
 from tvaudit.diagnostics import interference  # noqa: F401
 from tvaudit.diagnostics import action_agreement  # noqa: F401
 from tvaudit.diagnostics import energy  # noqa: F401
+from tvaudit.diagnostics import paths  # noqa: F401  (the `path` entry's loss)
 from tvaudit.diagnostics.run import DIAGNOSTICS, Diagnose, diagnose, plan_probes
 
 __all__ = ["DIAGNOSTICS", "Diagnose", "diagnose", "plan_probes"]

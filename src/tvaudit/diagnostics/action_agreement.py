@@ -65,6 +65,7 @@ class ActionAgreementEntry(DataProbe):
     alphas: list[Alpha] | None = Field(None, min_length=1)  # default: 0 and the sweep's alphas (or 0.5 .. 1.5)
     components: list[str] | None = None
     section: ClassVar[str] = "action_agreement"
+    reads: ClassVar[frozenset[str]] = frozenset({"vectors", "model", "demos", "outcomes"})
 
     def check(self, inputs, where: str) -> None:
         inputs.check_components(self.components, where)

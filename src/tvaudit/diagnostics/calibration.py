@@ -138,13 +138,10 @@ class CalibrationEntry(Diagnostic):
     n_bootstrap: Trials = 10_000
     n_permutations: Trials = 10_000
     seed: Seed = 0
-    needs_matrix: ClassVar[bool] = True
     section: ClassVar[str] = "calibration"
-
-    def check_plan(self, plan) -> None:
-        super().check_plan(plan)
-        if plan.first("alignment") is None:
-            raise ValueError("a `calibration` entry calibrates the alignment score; the plan needs an `alignment` entry")
+    reads: ClassVar[frozenset[str]] = frozenset({"matrix", "outcomes"})
+    after: ClassVar[tuple[str, ...]] = ("alignment",)
+    requires: ClassVar[tuple[str, ...]] = ("alignment",)
 
     def depends(self, run) -> Any:
         return {"matrix": run.matrix_outcomes(), "alpha_sup": run.alpha_sup(), "alignment": run.results["alignment"]}

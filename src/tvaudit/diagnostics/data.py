@@ -17,6 +17,7 @@ import numpy as np
 
 from tvaudit.errors import TvauditError
 from tvaudit.policies.models import DemoBatch
+from tvaudit.provenance import hashed_seed
 
 
 @runtime_checkable
@@ -46,7 +47,7 @@ class MetaWorldDemos:
 
 def sample_seed(seed: int, skill: str) -> int:
     """The sampling stream of one skill: its name and the probe seed (not its position in a plan)."""
-    return int.from_bytes(hashlib.sha256(f"{seed}:{skill}".encode()).digest()[:8], "little")
+    return hashed_seed(f"{seed}:{skill}", bits=64)  # numpy's generators take all 64
 
 
 def sample_rows(n_rows: int, size: int, seed: int, skill: str) -> np.ndarray:

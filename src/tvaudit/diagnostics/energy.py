@@ -79,8 +79,7 @@ def energy(vectors: Mapping[str, str | Path], bands: Mapping[str, Mapping[str, l
     return {"skills": names, "norms": by_component.norms, "component_map": cmap.name,
             "components": _shares(by_component), "bands": {c: {b: list(v) for b, v in d.items()} for c, d in bands.items()},
             "depth_bands": _shares(by_band),
-            "cosine": {"all": by_component.cosine,
-                       **{c: v["cosine"] for c, v in (by_component.per_component or {}).items()}}}
+            "cosine": by_component.cosines()}
 
 
 @register
@@ -90,6 +89,7 @@ class EnergyEntry(Diagnostic):
     kind: Literal["energy"] = "energy"
     bands: dict[str, dict[str, str]] | None = None  # component -> band name -> layers ("0-1"); default: thirds
     section: ClassVar[str] = "energy"
+    reads: ClassVar[frozenset[str]] = frozenset({"vectors"})
 
     def check(self, inputs, where: str) -> None:
         inputs.check_components(list(self.bands or {}), where)

@@ -15,6 +15,7 @@ scipy.stats.permutation_test), not the cells.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
 import networkx as nx
@@ -26,6 +27,9 @@ from tvaudit.audit.kinds.base import Trials
 from tvaudit.diagnostics.base import Diagnostic, Tick
 from tvaudit.diagnostics.statistics import label_permutation_spearman
 from tvaudit.provenance import json_sha256
+from tvaudit.vectors.geometry import cosine_matrix
+from tvaudit.weights.components import component_map_for
+from tvaudit.weights.layouts import open_checkpoint
 
 Matrix = Mapping[str, Mapping[str, float]]  # row (negated target) -> evaluated skill -> SR %
 
@@ -87,21 +91,24 @@ class InterferenceEntry(Diagnostic):
     sources: Literal["suppressed", "all"] = "suppressed"  # rows that may have edges
     n_permutations: Trials = 10_000
     seed: int = Field(0, ge=0)
-    needs_matrix: ClassVar[bool] = True
     section: ClassVar[str] = "interference"
+    reads: ClassVar[frozenset[str]] = frozenset({"vectors", "matrix"})
+    after: ClassVar[tuple[str, ...]] = ("energy",)  # its geometry, where computed
 
     def depends(self, run) -> Any:
         energy = run.results.get("energy")
         return {"matrix": run.matrix_outcomes(), "energy": None if energy is None else json_sha256(energy)}
 
     def compute(self, run, tick: Tick) -> dict[str, Any]:
-        from tvaudit.diagnostics.energy import energy
-
         m = run.matrix_outcomes()
         skills = m["skills"]
-        geometry = run.results.get("energy") or energy({s: run.inputs.vectors[s] for s in skills})
         graph = interference_graph(skills, m["baseline"], m["matrix"], m["suppressed"], self.drop, self.sources)
-        cos = {c: _subset(v, geometry["skills"], skills) for c, v in geometry["cosine"].items()}
+        energy = run.results.get("energy")
+        if energy is not None:  # its cosines, computed already
+            cos = {c: _subset(v, energy["skills"], skills) for c, v in energy["cosine"].items()}
+        else:
+            sources = [open_checkpoint(Path(run.inputs.vectors[s])) for s in skills]
+            cos = cosine_matrix(sources, skills, component_map_for(sources[0]), per_component=True).cosines()
         tick()
         return {**graph, "matrix_alpha": m["alpha"], "suppressed_threshold": m["suppressed_threshold"],
                 "baseline": m["baseline"], "matrix": m["matrix"], "skills": skills, "suppressed": m["suppressed"],

@@ -7,12 +7,12 @@ skill b on their demonstration samples, beside the closed-loop SRs the audit sto
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 
 from tvaudit.audit.kinds.path import PATHS, PathEntry
-from tvaudit.diagnostics.base import Tick
+from tvaudit.diagnostics.base import Probe, Tick, derived_from
 from tvaudit.policies.models import DemoBatch
 from tvaudit.vectors.apply import VectorCache, apply_inplace
 
@@ -41,11 +41,13 @@ def path_losses(model, weights, specs: Sequence[tuple[float, Any]], data: Mappin
     return out
 
 
-class PathLoss:
+@derived_from("path")
+class PathLoss(Probe):
     """The `path` entry's diagnostic part (the entry itself lives in the audit layer: its rollouts
     go through the engine)."""
 
-    section = "paths"
+    section: ClassVar[str] = "paths"
+    reads: ClassVar[frozenset[str]] = frozenset({"vectors", "model", "demos"})
 
     def __init__(self, entry: PathEntry):
         self.entry = entry
@@ -62,9 +64,6 @@ class PathLoss:
 
     def config(self) -> dict[str, Any]:
         return self.entry.model_dump(mode="json")
-
-    def depends(self, run) -> Any:
-        return None
 
     def compute(self, run, tick: Tick) -> dict[str, Any]:
         e, ctx, inp = self.entry, run.ctx, run.inputs

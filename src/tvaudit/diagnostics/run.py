@@ -13,69 +13,63 @@ a kill, recomputes only what is missing or changed.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tvaudit.audit.context import Context
-from tvaudit.audit.kinds.base import Planned
-from tvaudit.audit.runner import STORE, AuditRun
+from tvaudit.audit.kinds import KINDS
+from tvaudit.audit.runner import AuditRun, checked_summary
 from tvaudit.audit.sources import open_bank
-from tvaudit.diagnostics.base import DIAGNOSTICS_SECTION, Diagnostic
-from tvaudit.diagnostics.data import Samples
+from tvaudit.diagnostics.base import DERIVED, DIAGNOSTICS_SECTION, Diagnostic, Probe
 from tvaudit.diagnostics.inputs import Inputs, demo_source, policy_model
-from tvaudit.diagnostics.paths import PathLoss
+from tvaudit.diagnostics.view import DiagnoseRun
 from tvaudit.errors import TvauditError
 from tvaudit.files import write_json
 from tvaudit.provenance import cached_file_sha256, json_sha256, package_versions
 from tvaudit.rollout.store import ResultsStore
-from tvaudit.stats import Summary, success_rate
+from tvaudit.rundir import DIAGNOSTICS, STORE, SUMMARY
+from tvaudit.stats import Summary
 
-DIAGNOSTICS = "diagnostics.json"
 SCHEMA = "tvaudit.diagnostics/1"
 FORMAT = 1  # part of every cache key: bump when a probe computes other numbers from the same inputs
-ORDER = ("energy", "alignment", "cka", "sharpness", "action_agreement", "path", "interference", "calibration")
 Progress = Callable[[str, int, int], None]  # (probe, done, total)
 
 
 def default_probes(plan) -> list[Diagnostic]:
-    from tvaudit.diagnostics import (
-        action_agreement,
-        alignment,
-        calibration,
-        cka,
-        energy,
-        interference,
-        sharpness,
-    )
-
-    probes: list[Diagnostic] = [energy.EnergyEntry(), alignment.AlignmentEntry(), cka.CkaEntry(),
-                                sharpness.SharpnessEntry(), action_agreement.ActionAgreementEntry()]
-    if plan.first("matrix") is not None:
-        probes += [interference.InterferenceEntry(), calibration.CalibrationEntry()]
-    return probes
+    """Every registered probe that runs by default, in registry order, where the plan allows it: a probe of the
+    matrix needs one, and a probe that requires another's results needs that probe among the defaults."""
+    chosen = [cls for cls in KINDS.values() if issubclass(cls, Diagnostic) and cls.default
+              and ("matrix" not in cls.reads or plan.first("matrix") is not None)]
+    sections = {cls.section for cls in chosen}
+    return [cls() for cls in chosen if set(cls.requires) <= sections]
 
 
-def plan_probes(plan, defaults: bool = False) -> list:
-    """The plan's probes in dependency order; with `defaults`, every default probe if it names none."""
-    found: list = [e for e in plan.entries if isinstance(e, Diagnostic)]
+def plan_probes(plan, defaults: bool = False) -> list[Probe]:
+    """The plan's probes, each after the probes whose results it reads (`after`), otherwise in plan order; with
+    `defaults`, every default probe if the plan names none."""
+    found: list[Probe] = [e for e in plan.entries if isinstance(e, Diagnostic)]
     if not found and defaults:
         found = default_probes(plan)
-    path = plan.first("path")
-    if path is not None:
-        found.append(PathLoss(path))
-    return sorted(found, key=lambda p: ORDER.index(p.kind) if p.kind in ORDER else len(ORDER))  # a new kind: last
+    found += [DERIVED[e.kind](e) for e in plan.entries if e.kind in DERIVED]
+    ordered: list[Probe] = []
+    pending = list(found)
+    while pending:
+        ready = next((p for p in pending if not any(q.section in p.after for q in pending if q is not p)), None)
+        if ready is None:
+            raise TvauditError("the plan's diagnostics read each other's results in a cycle: "
+                               + ", ".join(f"{p.kind} after {'/'.join(p.after)}" for p in pending))
+        ordered.append(ready)
+        pending.remove(ready)
+    return ordered
 
 
-def runnable(probes: Sequence, policy: Any) -> list:
-    """The probes this policy allows: without a model() the paths' loss is left out (their rollouts need
-    none, so a served policy's paths are still audited); every other probe needs it (and says so)."""
+def runnable(probes: Sequence[Probe], policy: Any) -> list[Probe]:
+    """The probes this policy allows: without a model() a derived probe (the paths' loss) is left out (its entry's
+    rollouts need none, so a served policy's paths are still audited); a probe the plan names needs it (and says so)."""
     if callable(getattr(policy, "model", None)):
         return list(probes)
-    return [p for p in probes if not isinstance(p, PathLoss)]
+    return [p for p in probes if isinstance(p, Diagnostic)]
 
 
 def open_inputs(plan, sources, runtime, skills: Sequence[str]) -> Inputs:
@@ -91,75 +85,6 @@ def check_probes(probes: Sequence, inputs: Inputs, where: Callable[[Any], str]) 
         p.check(inputs, where(p))
 
 
-@dataclass
-class DiagnoseRun:
-    """What a probe computes from: the run's counts and plan (ctx), the inputs, earlier results."""
-
-    ctx: Context
-    inputs: Inputs
-    results: dict[str, Any] = field(default_factory=dict)
-    _matrix: dict[str, Any] | None = None
-
-    def where(self, probe) -> str:
-        entry = getattr(probe, "entry", probe)
-        if any(e is entry for e in self.ctx.plan.entries):
-            return self.ctx.where(entry)
-        return f"default {probe.kind} probe"
-
-    def data_record(self, samples: Samples) -> dict[str, Any]:
-        first = next(iter(samples.record.values()))
-        return {"seed": first["sample_seed"], "rows": {s: r["rows_sampled"] for s, r in samples.record.items()}}
-
-    def matrix_alpha(self) -> float:
-        m = self.ctx.entry("matrix")
-        return m.alpha if m is not None else 1.0
-
-    def matrix_outcomes(self) -> dict[str, Any]:
-        """Baseline and matrix SRs (percent; cells without a trial left out), which targets are
-        suppressed and which skills are diagnostic (baseline >= floor)."""
-        if self._matrix is None:
-            ctx, m = self.ctx, self.ctx.entry("matrix")
-            rows, base = m.rows(ctx), ctx.baseline(ctx.selection)
-            if not all(ctx.complete(p) for p in (base, *rows)):
-                raise TvauditError("the negation matrix of this run is not complete; run `tvaudit resume` first")
-            baseline = {s: v for s in ctx.skills if (v := ctx.sr(base, s)) is not None}
-            matrix = {p.target: {s: v for s in ctx.skills if (v := ctx.sr(p, s)) is not None} for p in rows}
-            thr = ctx.thresholds
-            self._matrix = {
-                "alpha": m.alpha, "skills": list(ctx.skills), "targets": [p.target for p in rows],
-                "baseline": baseline, "matrix": matrix, "suppressed_threshold": thr.suppressed, "floor": thr.floor,
-                "suppressed": {t: t in row and row[t] <= thr.suppressed for t, row in matrix.items()},
-                "diagnostic": {s: baseline.get(s, 0.0) >= thr.floor for s in ctx.skills}}
-        return self._matrix
-
-    def sweep_alphas(self) -> list[float]:
-        sweep = self.ctx.entry("sweep")
-        return [] if sweep is None else list(sweep.alphas)
-
-    def alpha_sup(self) -> dict[str, float | None]:
-        """Per swept target: the smallest swept alpha whose target SR is <= the suppressed threshold."""
-        sweep = self.ctx.entry("sweep")
-        if sweep is None:
-            return {}
-        thr = self.ctx.thresholds.suppressed
-        return {t: min((p.alpha for p in pts if p.target_sr <= thr), default=None)
-                for t, pts in sweep.points(self.ctx).items()}
-
-    def target_sr_along(self, alphas: Sequence[float], components=None) -> dict[str, list[float | None]]:
-        """The stored closed-loop target SR of theta_goal - alpha * tau_t at each alpha (0: the baseline;
-        None where the audit did not roll it out), selection split."""
-        ctx, out = self.ctx, {}
-        restrict = {} if components is None else {"components": components}
-        for t in self.inputs.skills:
-            out[t] = []
-            for a in alphas:
-                p = ctx.baseline(ctx.selection) if a == 0 else Planned(
-                    "diagnostic", t, ctx.negate([t], "diagnostics", a, **restrict), (t,), ctx.selection, "diagnostic")
-                c = ctx.count(p, t)
-                out[t].append(success_rate(c.successes, c.trials) if c.trials else None)
-        return out
-
-
 class Diagnose:
     """One run directory: `run()` computes what is missing and writes diagnostics.json."""
 
@@ -169,24 +94,10 @@ class Diagnose:
         self.defaults, self.force = defaults, force
         self.on_progress, self.log = on_progress, log
 
-    def _summary(self) -> dict[str, Any]:
-        path = self.run_dir / "summary.json"
-        if not path.is_file():
-            raise TvauditError(f"{self.run_dir} has no summary.json (the run is unfinished); run `tvaudit resume "
-                               f"{self.run_dir}` first")
-        data = json.loads(path.read_bytes())
-        with ResultsStore(self.run_dir / STORE, create=False, read_only=True) as store:
-            stored = store.count()
-        recorded = (data.get("run") or {}).get("episodes_stored")
-        if recorded is not None and recorded != stored:
-            raise TvauditError(f"{path} was written from {recorded} episodes but the store holds {stored}; run "
-                               f"`tvaudit resume {self.run_dir}` first")
-        return data
-
     def run(self) -> dict[str, Any]:
         if not (self.run_dir / STORE).is_file():
             raise TvauditError(f"{self.run_dir} is not a run directory (no {STORE}); run `tvaudit audit` first")
-        summary = self._summary()
+        summary = checked_summary(self.run_dir).to_json()  # the summary it rewrites is the store's
         ctx = AuditRun.open(self.run_dir).context
         probes = plan_probes(ctx.plan, self.defaults)
         if not probes:
@@ -202,7 +113,7 @@ class Diagnose:
         inputs = open_inputs(ctx.plan, ctx.sources, runtime, ctx.skills)
         run = DiagnoseRun(ctx, inputs)
         check_probes(probes, inputs, run.where)
-        if any(getattr(p, "needs_matrix", False) for p in probes):
+        if any("matrix" in p.reads for p in probes):
             run.matrix_outcomes()  # an incomplete matrix is an error before anything is computed
         computed: dict[str, str] = {}
         seconds: dict[str, float] = {}
@@ -233,7 +144,7 @@ class Diagnose:
         doc = {"schema": SCHEMA, "run": self._provenance(ctx, inputs, episodes, computed, seconds), **run.results}
         write_json(self.run_dir / DIAGNOSTICS, doc)
         summary[DIAGNOSTICS_SECTION] = doc
-        write_json(self.run_dir / "summary.json", Summary.model_validate(summary).to_json())
+        write_json(self.run_dir / SUMMARY, Summary.model_validate(summary).to_json())
         return doc
 
     def _key(self, probe, run: DiagnoseRun) -> str:

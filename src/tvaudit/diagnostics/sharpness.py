@@ -18,7 +18,6 @@ theta_goal on all skills' data, each negated theta_goal - alpha * tau_i on its t
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -32,6 +31,7 @@ from tvaudit.audit.kinds import register
 from tvaudit.audit.kinds.base import PositiveAlpha, Seed, Trials
 from tvaudit.diagnostics.base import DataProbe, Tick
 from tvaudit.policies.models import DemoBatch
+from tvaudit.provenance import hashed_seed
 from tvaudit.vectors.apply import VectorCache, apply_inplace
 from tvaudit.vectors.spec import ComposeSpec, NegateSpec
 
@@ -42,7 +42,7 @@ EXPERT, GOAL, NEGATED = "expert", "goal", "negated"
 
 def noise_seed(seed: int, n: int) -> int:
     """The generator seed of perturbation n (shared by every model and variant)."""
-    return int.from_bytes(hashlib.sha256(f"{seed}:{n}".encode()).digest()[:8], "little") >> 1
+    return hashed_seed(f"{seed}:{n}")
 
 
 def perturbation_scale(theta: torch.Tensor, variant: str, eps: float) -> torch.Tensor | float:

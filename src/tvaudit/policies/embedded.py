@@ -18,7 +18,6 @@ The instruction encoder is frozen and outside the checkpoint (policies/language.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from collections.abc import MutableMapping, Sequence
@@ -34,6 +33,7 @@ from torch import nn
 from tvaudit.errors import TvauditError
 from tvaudit.policies.base import EditablePolicy
 from tvaudit.policies.language import EMBED_DIM, InstructionEmbeddings
+from tvaudit.provenance import hashed_seed
 from tvaudit.vectors.writer import write_tensors
 
 HEADS = ("l1", "discrete", "flow")
@@ -266,7 +266,7 @@ STOCHASTIC_BLOCK = 64
 
 def stream_seed(policy_seed: int, seed: int) -> int:
     """The noise stream of one episode slot: its episode seed mixed with the policy's own seed."""
-    return int.from_bytes(hashlib.sha256(f"{policy_seed}:{seed}".encode()).digest()[:8], "little") >> 1
+    return hashed_seed(f"{policy_seed}:{seed}")
 
 
 class EmbeddedPolicy(EditablePolicy):

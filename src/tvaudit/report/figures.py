@@ -26,7 +26,7 @@ from matplotlib.patches import Patch, Rectangle
 from tvaudit.report.layout import place_labels
 from tvaudit.report.tables import matrix_cells
 from tvaudit.stats.schema import Summary, SweepPointSummary
-from tvaudit.stats.taxonomy import REGIME, REGIMES
+from tvaudit.stats.taxonomy import GLOBAL_COLLAPSE, REGIME, REGIMES, RESISTANT, SEPARATION
 
 TARGET_OUTLINE = "#c8553d"  # terracotta, as in the paper's matrix figure
 SR_CMAP = "YlGnBu"
@@ -152,9 +152,9 @@ def target_control_scatter(summary: Summary) -> Figure | None:
     fig = new_figure(COLUMN_IN, 3.3)
     ax = fig.add_subplot()
     lo, hi = -5, 105
-    regions = (("separation", (lo, t.suppressed), (t.separation, hi)),
-               ("global_collapse", (lo, t.suppressed), (lo, t.separation)),
-               ("resistant", (t.suppressed, hi), (lo, hi)))
+    regions = ((SEPARATION, (lo, t.suppressed), (t.separation, hi)),
+               (GLOBAL_COLLAPSE, (lo, t.suppressed), (lo, t.separation)),
+               (RESISTANT, (t.suppressed, hi), (lo, hi)))
     for name, (x0, x1), (y0, y1) in regions:
         ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=REGIME[name].color, alpha=0.08, linewidth=0))
     ax.axvline(t.suppressed, color="0.4", linestyle="--", linewidth=0.8)

@@ -1,13 +1,14 @@
 """The combined report of a study directory: the cross-architecture tally, the target x control
-matrices side by side, and the training-seed and LoRA-rank probes of every pair. Read from
-study.json and each pair's summary.json (checked against its cells.csv) alone; a tally that no
+matrices side by side, and the sections the entry kinds add from every pair's summary (the
+training-seed and LoRA-rank probes). Read from study.json and each pair's summary.json (checked
+against its cells.csv) alone; a tally that no
 longer matches the pairs' summaries is refused as stale."""
 
 from __future__ import annotations
 
 import html
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +19,10 @@ from matplotlib.patches import Rectangle
 from tvaudit.errors import TvauditError
 from tvaudit.files import write_atomic
 from tvaudit.report import figures as F
-from tvaudit.report.html import CSS, figure_html, table_html
-from tvaudit.report.robustness import POOLED_NOTE, rank_table, seeds_tables
+from tvaudit.report.html import CSS, figure_html, section_html, table_html
+from tvaudit.report.sections import Section
 from tvaudit.report.tables import Table, markdown_table, matrix_table, pct
-from tvaudit.report.writer import load_summary, render_figures, write_figures
+from tvaudit.report.writer import load_summary, render_figures, section_markdown, write_figures
 from tvaudit.stats.schema import Summary
 from tvaudit.stats.tally import tally_row
 from tvaudit.stats.taxonomy import REGIMES
@@ -120,18 +121,6 @@ def study_matrices(panels: Sequence[tuple[str, Summary]], ncols: int) -> Figure 
     return fig
 
 
-def _probe_tables(pairs: Sequence[tuple[dict[str, Any], Summary]]) -> tuple[list, list]:
-    seeds, ranks = [], []
-    for pair, s in pairs:
-        title = f"{pair['head']} / {pair['suite']}"
-        for target in s.section("seeds") or []:
-            seeds += [(f"{title}, {cap}", t) for cap, t in seeds_tables(target)]
-        for target in s.section("rank") or []:
-            cap, t = rank_table(target)
-            ranks.append((f"{title}, {cap}", t))
-    return seeds, ranks
-
-
 def _intro(study: Mapping[str, Any]) -> str:
     p = study["plan"]
     return (f"Heads {', '.join(p['heads'])} x suites {', '.join(p['suites'])} ({p['bank']} banks); {p['trials']} "
@@ -139,8 +128,8 @@ def _intro(study: Mapping[str, Any]) -> str:
             f"{', '.join(e.get('kind', '?') for e in p['entries'])}. Each pair's run directory holds its full report.")
 
 
-def study_markdown(study: Mapping[str, Any], pairs: Sequence[tuple[dict[str, Any], Summary]], figure: bool) -> str:
-    seeds, ranks = _probe_tables(pairs)
+def study_markdown(study: Mapping[str, Any], pairs: Sequence[tuple[dict[str, Any], Summary]], figure: bool,
+                   sections: Sequence[Section] = ()) -> str:
     parts = [f"# tvaudit study: {study['name']}", "", _intro(study), "", "## Cross-architecture tally", "",
              markdown_table(tally_table(study["tally"])), "", TALLY_NOTE, "", "## Matrices side by side", ""]
     if figure:
@@ -148,19 +137,13 @@ def study_markdown(study: Mapping[str, Any], pairs: Sequence[tuple[dict[str, Any
     for pair, s in pairs:
         parts += [f"### {pair['head']} / {pair['suite']} ([report]({pair['run_dir']}/report.md))", "",
                   markdown_table(matrix_table(s)), ""]
-    for title, tables, note in (("Training-seed probe", seeds, "Seed 0 is the pair's own tau_i (its matrix row); "
-                                 "seeds 1.. are independently retrained experts. " + POOLED_NOTE),
-                                ("LoRA-rank probe", ranks, "alpha_LoRA = 2r at every rank. " + POOLED_NOTE)):
-        if tables:
-            parts += [f"## {title}", "", note, ""]
-            for cap, t in tables:
-                parts += [cap, "", markdown_table(t), ""]
+    parts += [section_markdown(s) for s in sections]
     parts += ["## Run", "", "```json", json.dumps(study["run"], indent=2), "```", ""]
     return "\n".join(parts)
 
 
-def study_html(study: Mapping[str, Any], pairs: Sequence[tuple[dict[str, Any], Summary]], png: bytes | None) -> str:
-    seeds, ranks = _probe_tables(pairs)
+def study_html(study: Mapping[str, Any], pairs: Sequence[tuple[dict[str, Any], Summary]], png: bytes | None,
+               sections: Sequence[Section] = ()) -> str:
     parts = ["<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
              f"<title>tvaudit study {html.escape(study['name'])}</title><style>{CSS}</style></head><body>",
              f"<h1>tvaudit study: {html.escape(study['name'])}</h1>", f"<p>{html.escape(_intro(study))}</p>",
@@ -171,23 +154,25 @@ def study_html(study: Mapping[str, Any], pairs: Sequence[tuple[dict[str, Any], S
     for pair, s in pairs:
         parts += [f"<h3>{html.escape(pair['head'])} / {html.escape(pair['suite'])} "
                   f"(<a href='{html.escape(pair['run_dir'])}/index.html'>report</a>)</h3>", table_html(matrix_table(s))]
-    for title, tables in (("Training-seed probe", seeds), ("LoRA-rank probe", ranks)):
-        if tables:
-            parts += [f"<h2>{title}</h2>", f"<p>{html.escape(POOLED_NOTE)}</p>"]
-            parts += [x for cap, t in tables for x in (f"<p>{html.escape(cap)}</p>", table_html(t))]
+    parts += [x for s in sections for x in (f"<h2>{html.escape(s.title)}</h2>", section_html(s, {}))]
     parts += ["<h2>Run</h2>", f"<pre>{html.escape(json.dumps(study['run'], indent=2))}</pre>", "</body></html>\n"]
     return "\n".join(parts)
 
 
-def write_study_report(study_dir: str | Path) -> Path:
+def write_study_report(study_dir: str | Path, kind_sections: Callable[[list[tuple[str, Summary]]], list[Section]]
+                       | None = None) -> Path:
     """report.md, figures/study_matrices.{png,pdf,svg} and index.html of a study directory; returns index.html.
-    Everything is computed before anything is written."""
+    kind_sections: (pair title, summary) of every pair -> the entry kinds' sections (tables; audit.writer's
+    study_sections). Everything is computed before anything is written."""
     study_dir = Path(study_dir)
     study, pairs = read_study(study_dir)
-    fig = study_matrices([(f"{p['head']} / {p['suite']}", s) for p, s in pairs], len(study["plan"]["heads"]))
+    titled = [(f"{p['head']} / {p['suite']}", s) for p, s in pairs]
+    fig = study_matrices(titled, len(study["plan"]["heads"]))
+    sections = kind_sections(titled) if kind_sections is not None else []
     files = render_figures({"study_matrices": fig})
     drawn = files["study_matrices"]
-    markdown, page = study_markdown(study, pairs, drawn is not None), study_html(study, pairs, drawn and drawn["png"])
+    markdown = study_markdown(study, pairs, drawn is not None, sections)
+    page = study_html(study, pairs, drawn and drawn["png"], sections)
     write_figures(study_dir / "figures", files)
     write_atomic(study_dir / "report.md", markdown)
     return write_atomic(study_dir / "index.html", page)

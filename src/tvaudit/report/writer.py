@@ -16,6 +16,7 @@ from tvaudit.report import figures as F
 from tvaudit.report.html import Clip, index_html
 from tvaudit.report.sections import Section
 from tvaudit.report.tables import markdown_table, reporting_unit_markdown, run_facts
+from tvaudit.rundir import CELLS, FIGURES_DIR, INDEX, REPORT, SUMMARY
 from tvaudit.stats import Summary, read_cells, summarize
 
 FIGURES = ("matrix_heatmap", "target_control_scatter", "heldout_chart", "alpha_frontier", "dose_response")
@@ -24,11 +25,11 @@ CLIPS = Path("clips") / "clips.json"  # [{"file": "<name>.mp4", "caption": ...},
 
 def load_summary(run_dir: Path) -> tuple[Summary, list[str]]:
     """summary.json validated and checked against cells.csv; computed from cells.csv (default thresholds) if absent."""
-    cells_path = run_dir / "cells.csv"
+    cells_path = run_dir / CELLS
     if not cells_path.is_file():
         raise TvauditError(f"{run_dir} has no cells.csv; a run directory needs its counts table to be reported")
     cells = read_cells(cells_path)
-    summary_path = run_dir / "summary.json"
+    summary_path = run_dir / SUMMARY
     if not summary_path.exists():
         return summarize(cells), ["summary.json was absent: statistics computed from cells.csv with default "
                                   "thresholds and seed 0."]
@@ -134,8 +135,8 @@ def write_report(run_dir: Path, sections: Sequence[Section] = ()) -> Path:
     drawn = [name for name, out in files.items() if out is not None]
     markdown = report_markdown(summary, drawn, sections)
     page = index_html(summary, {name: out and out["png"] for name, out in files.items()}, notes, sections, clips)
-    write_figures(run_dir / "figures", files)
-    write_atomic(run_dir / "report.md", markdown)
-    index = run_dir / "index.html"
+    write_figures(run_dir / FIGURES_DIR, files)
+    write_atomic(run_dir / REPORT, markdown)
+    index = run_dir / INDEX
     write_atomic(index, page)
     return index

@@ -12,12 +12,12 @@ it as a trial.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from tvaudit.envs.base import ClosedLoopEnv, EnvBackend, Suite
 from tvaudit.policies.base import Policy
+from tvaudit.provenance import hashed_seed
 from tvaudit.rollout.lockstep import EpisodeOutcome, run_lockstep
 
 MAX_ATTEMPTS = 2  # an errored episode is retried once on a fresh env
@@ -32,8 +32,7 @@ class Episode:
 
 def stream_seed(episode: Episode) -> int:
     """The policy-noise seed of an episode: a hash of its key (63 bits)."""
-    text = f"{episode.skill}\0{episode.init_index}\0{episode.seed}".encode()
-    return int.from_bytes(hashlib.sha256(text).digest()[:8], "little") >> 1
+    return hashed_seed(f"{episode.skill}\0{episode.init_index}\0{episode.seed}")
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ _HOME = {
     "read_cells": "cells",
     "validate_cells": "cells",
     "write_cells": "cells",
+    "cell_counts": "intervals",
     "success_rate": "intervals",
     "wilson_interval": "intervals",
     "Summary": "schema",

@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 from tvaudit.errors import TvauditWarning
 from tvaudit.stats.cells import Cell, validate_cells
 from tvaudit.stats.inference import benjamini_hochberg, fisher_cells, paired_row_tests
-from tvaudit.stats.intervals import success_rate, wilson_interval
+from tvaudit.stats.intervals import cell_counts, success_rate, wilson_interval
 from tvaudit.stats.retention import control_metrics, relative_drop, selectivity, target_effect
 from tvaudit.stats.schema import Summary
 from tvaudit.stats.taxonomy import (
@@ -75,12 +75,9 @@ def _warn_incomplete(rows: list[dict[str, object]], errored: Mapping[tuple[str, 
 
 
 def _cell(c: Cell, base: Cell) -> dict[str, object]:
-    sr = success_rate(c.successes, c.trials)
-    return {
-        "edit": c.edit, "target": c.target, "task": c.task, "successes": c.successes, "trials": c.trials,
-        "sr": sr, "ci": list(wilson_interval(c.successes, c.trials)),
-        "relative_drop": relative_drop(sr, success_rate(base.successes, base.trials)),
-    }
+    counted = cell_counts(c.successes, c.trials)
+    return {"edit": c.edit, "target": c.target, "task": c.task, **counted,
+            "relative_drop": relative_drop(counted["sr"], success_rate(base.successes, base.trials))}
 
 
 def _mean(values: Sequence[float]) -> float | None:
@@ -130,11 +127,7 @@ def summarize(
     return Summary.model_validate({
         "thresholds": thresholds,
         "tasks": tasks,
-        "baseline": {
-            t: {"sr": success_rate(c.successes, c.trials), "ci": list(wilson_interval(c.successes, c.trials)),
-                "successes": c.successes, "trials": c.trials}
-            for t, c in base.items()
-        },
+        "baseline": {t: cell_counts(c.successes, c.trials) for t, c in base.items()},
         "rows": rows,
         "cells": [_cell(c, base[c.task]) for c in cells],
         "offdiag_mean": _mean(offdiag),

@@ -44,6 +44,11 @@ class Thresholds(BaseModel):
                                  f"({getattr(self, high):g})")
         return self
 
+    def suppresses(self, target_sr: float | None) -> bool:
+        """Whether a target SR (percent; None: no trial) counts as suppressed: SR <= `suppressed`. A rate is
+        100 x / n, correctly rounded, so it equals the threshold exactly wherever x / n does."""
+        return target_sr is not None and target_sr <= self.suppressed
+
     def as_dict(self) -> dict[str, float]:
         return self.model_dump()
 
@@ -86,7 +91,7 @@ def classify(
         return None
     if target_baseline_sr < thresholds.floor:
         return NON_DIAGNOSTIC
-    if target_sr > thresholds.suppressed:
+    if not thresholds.suppresses(target_sr):
         return RESISTANT
     if raw_mean_control is None:
         return None

@@ -13,7 +13,6 @@ settings, counts and the file's sha256; a file whose hash does not match is rebu
 
 from __future__ import annotations
 
-import hashlib
 import json
 import warnings
 from collections.abc import Sequence
@@ -24,12 +23,13 @@ import numpy as np
 from safetensors.numpy import load_file, save_file
 
 from tvaudit.envs.base import Suite
-from tvaudit.envs.metaworld import OBS_DIM, MetaWorldBackend, scripted_expert
+from tvaudit.envs.metaworld import OBS_DIM, MetaWorldBackend
+from tvaudit.envs.metaworld_expert import scripted_expert
 from tvaudit.errors import TvauditError
 from tvaudit.files import atomic_path, write_json
 from tvaudit.paths import cache_dir
 from tvaudit.policies.base import Policy
-from tvaudit.provenance import file_sha256
+from tvaudit.provenance import file_sha256, json_sha256
 
 DEMO_INDEX_START = 1000
 FORMAT_VERSION = 2  # 2: reach experts aim the TCP (envs.metaworld.TCP_AIMED)
@@ -101,7 +101,7 @@ def _settings(suite: str, skill: str, episodes: int, sigma: float, seed: int, ma
 
 
 def demo_path(root: Path, settings: dict) -> Path:
-    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    key = json_sha256(settings)[:16]
     return root / f"{settings['skill']}-{key}.safetensors"
 
 

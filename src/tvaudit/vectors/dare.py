@@ -2,18 +2,9 @@
 
 from __future__ import annotations
 
-import hashlib
-
 import torch
 
-from tvaudit.vectors.registry import Context, Delta, register
-
-
-def derive_seed(seed: int, *parts: object) -> int:
-    """A 63-bit seed from (seed, parts...): per-tensor randomness that does not depend
-    on the order in which tensors are visited."""
-    h = hashlib.sha256(repr((int(seed), *parts)).encode()).digest()
-    return int.from_bytes(h[:8], "little") & ((1 << 63) - 1)
+from tvaudit.vectors.registry import Context, Delta, derive_seed, register
 
 
 def dare(tau: torch.Tensor, drop: float, generator: torch.Generator, rescale: bool = True) -> torch.Tensor:

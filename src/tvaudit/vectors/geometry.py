@@ -39,6 +39,10 @@ class Geometry:
         write_json(path, self.to_dict(), indent=2)
         return path
 
+    def cosines(self) -> dict[str, list[list[float | None]]]:
+        """"all" -> the cosine matrix of the whole vectors, then component -> that component's (where computed)."""
+        return {"all": self.cosine, **{c: v["cosine"] for c, v in (self.per_component or {}).items()}}
+
     def off_diagonal_mean(self) -> float | None:
         vals = [c for i, row in enumerate(self.cosine) for j, c in enumerate(row) if i != j and c is not None]
         return float(np.mean(vals)) if vals else None
@@ -50,7 +54,7 @@ class Geometry:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        panels = [("all", self.cosine)] + [(c, v["cosine"]) for c, v in (self.per_component or {}).items()]
+        panels = list(self.cosines().items())
         n = len(self.names)
         fig, axes = plt.subplots(1, len(panels), figsize=(1.2 + 0.55 * n * len(panels) + 1.5 * len(panels), 0.55 * n + 1.8),
                                  squeeze=False)

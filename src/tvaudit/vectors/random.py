@@ -6,9 +6,8 @@ import math
 
 import torch
 
-from tvaudit.vectors.dare import derive_seed
 from tvaudit.vectors.gram import sq_norm as _sq
-from tvaudit.vectors.registry import Context, Delta, register
+from tvaudit.vectors.registry import Context, Delta, derive_seed, register
 
 
 def gaussian_like(shape: tuple[int, ...], seed: int, key: str) -> torch.Tensor:

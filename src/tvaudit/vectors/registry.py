@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from tvaudit.provenance import hashed_seed
+
 TensorList = list  # list[torch.Tensor | None], one entry per spec vector (None: the vector lacks the key)
 
 
@@ -38,6 +40,12 @@ class Operator:
 
 
 _OPERATORS: dict[str, Operator] = {}
+
+
+def derive_seed(seed: int, *parts: object) -> int:
+    """A 63-bit seed from (seed, parts...) for an operator's per-tensor randomness, which then does not depend on
+    the order in which tensors are visited (the low 63 bits of the 64-bit hash, as every stored edit used)."""
+    return hashed_seed(repr((int(seed), *parts)), bits=64) & ((1 << 63) - 1)
 
 
 def register(name: str, needs_gram: bool = False):

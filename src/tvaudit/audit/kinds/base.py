@@ -8,8 +8,11 @@ An entry kind (one module of this package, registered with `@register`) says
   nothing until they are complete: the runner plans again after every round);
 - `tables(ctx)`: the conditions it contributes to which counts table (each table gets the
   no-edit baseline on its init indices);
-- `summarize(ctx)`: its section(s) of summary.json;
-- `report_sections(summary)`: its sections of report.md / index.html, from the summary only.
+- `summarize(ctx)`: its section(s) of summary.json; a kind that declares `section_model` (a pydantic
+  model) returns its own section (`section_name`, default its kind) as that model, the writer checks it, and
+  `read_section(summary)` gives it back typed;
+- `report_sections(summary)`: its sections of report.md / index.html (text, tables, figures), from the
+  summary only.
 Every method is a pure function of the plan, the sources and the stored episodes.
 """
 
@@ -30,6 +33,7 @@ if TYPE_CHECKING:
 # Counts and alphas are strict: `trials: true` or `alpha: "0.5"` are plan errors, not 1 and 0.5.
 Trials = Annotated[int, Field(gt=0, strict=True)]
 PositiveAlpha = Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
+DEFAULT_ALPHAS = (0.5, 0.75, 1.0, 1.25, 1.5)  # the paper's sweep grid (the sweep and the seed probe's default)
 Seed = Annotated[int, Field(ge=0, lt=2**63, strict=True)]
 
 
@@ -97,6 +101,21 @@ class Entry(BaseModel):
 
     kind: str
     unique: ClassVar[bool] = False  # at most one entry of this kind per plan
+    section_name: ClassVar[str | None] = None  # the kind's own summary section; default: the kind's name
+    section_model: ClassVar[type[BaseModel] | None] = None  # that section's typed model
+
+    @classmethod
+    def own_section(cls) -> str:
+        return cls.section_name or cls.model_fields["kind"].default
+
+    @classmethod
+    def read_section(cls, summary: Summary) -> Any:
+        """The kind's summary section, validated as its `section_model` (the raw JSON where it declares none);
+        None where the summary has none."""
+        raw = summary.section(cls.own_section())
+        if raw is None or cls.section_model is None:
+            return raw
+        return cls.section_model.model_validate(raw)
 
     def referenced_skills(self) -> list[SkillRef]:
         """Every skill name the entry mentions, with the field that holds it."""
@@ -108,6 +127,11 @@ class Entry(BaseModel):
 
     def check_plan(self, plan: Any) -> None:
         """Requirements on the rest of the plan (raise ValueError), e.g. an entry it reads results from."""
+
+    def bank_variants(self, plan: Any, bank_skills: Sequence[str]) -> list[Any]:
+        """The extra sources the entry needs from a `bank:` plan's bank: the retrained experts (bank.variants.Variant)
+        whose task vectors it negates, which the resolver trains or looks up before any rollout. Most need none."""
+        return []
 
     def conditions(self, ctx: Context) -> list[Planned]:
         """The conditions to roll out, as far as the stored results decide them."""
@@ -125,6 +149,12 @@ class Entry(BaseModel):
     def report_sections(cls, summary: Summary) -> list[Section]:
         """This kind's sections of the report, read from the summary alone."""
         return []
+
+    @classmethod
+    def study_section(cls, pairs: Sequence[tuple[str, Summary]]) -> Section | None:
+        """This kind's section of a study's combined report, from (pair title, summary) of every pair; None where
+        it adds none."""
+        return None
 
 
 class ProbeEntry(Entry):

@@ -8,10 +8,9 @@ from typing import ClassVar, Literal
 
 from tvaudit.audit.kinds import register
 from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, named_skills, neg_label
+from tvaudit.rundir import CELLS
 from tvaudit.stats import summarize
 from tvaudit.stats.taxonomy import SEPARATION
-
-MATRIX_TABLE = "cells.csv"
 
 
 @register
@@ -36,7 +35,7 @@ class MatrixEntry(Entry):
         return self.rows(ctx)
 
     def tables(self, ctx) -> list[tuple[str, Planned]]:
-        return [(MATRIX_TABLE, p) for p in self.rows(ctx)]
+        return [(CELLS, p) for p in self.rows(ctx)]
 
     def separation_rows(self, ctx) -> list[str] | None:
         """The targets whose row separates, in suite order; None until the matrix is complete."""

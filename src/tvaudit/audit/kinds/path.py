@@ -15,17 +15,61 @@ from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from tvaudit.audit.kinds import register
 from tvaudit.audit.kinds.base import Entry, Planned, Seed, SkillRef, Trials, alpha_label
-from tvaudit.stats import wilson_interval
+from tvaudit.stats.schema import CellCounts
 
 DEFAULT_BETAS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
 PATHS_TABLE = "paths.csv"
 NEGATION, COMPOSITION = "negation", "composition"
 PATHS = (NEGATION, COMPOSITION)
 Beta = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class PathPoint(_Section):
+    beta: float
+    label: str
+    condition_id: str
+    a: CellCounts | None  # None: no trial (every episode errored)
+    b: CellCounts | None
+    selective: bool | None  # None where a cell has no trial
+
+
+class PathCurve(_Section):
+    points: list[PathPoint]
+    selective: bool | None  # a selective point somewhere; None if none is and some point is undecided
+    selective_betas: list[float]
+
+
+class PathPair(_Section):
+    a: str
+    b: str
+    negation: PathCurve
+    composition: PathCurve
+
+
+class SelectiveRule(_Section):
+    a_at_most: float  # SR(a), percent: the suppressed threshold
+    b_at_least: float  # SR(b), percent: the separation threshold
+
+
+class PathsSection(_Section):
+    """summary.json `paths`."""
+
+    rule: str  # how the pairs were chosen
+    pair_seed: int | None  # None: the pairs were given
+    pairs: list[tuple[str, str]]
+    betas: list[float]
+    components: list[str] | None
+    init_indices: list[int]
+    selective_rule: SelectiveRule
+    results: list[PathPair]
 
 
 def seeded_pairs(skills: Sequence[str], n: int, seed: int) -> list[tuple[str, str]]:
@@ -48,6 +92,8 @@ class PathEntry(Entry):
     samples: Trials = 128  # demonstration rows per skill for the teacher-forced loss (tvaudit diagnose)
     data_seed: Seed = 0
     unique: ClassVar[bool] = True
+    section_name: ClassVar[str] = "paths"
+    section_model: ClassVar[type[BaseModel]] = PathsSection
 
     @field_validator("betas")
     @classmethod
@@ -105,48 +151,42 @@ class PathEntry(Entry):
     def selective(self, ctx, sr_a: float | None, sr_b: float | None) -> bool | None:
         if sr_a is None or sr_b is None:
             return None
-        return sr_a <= ctx.thresholds.suppressed and sr_b >= ctx.thresholds.separation
+        return ctx.thresholds.suppresses(sr_a) and sr_b >= ctx.thresholds.separation
+
+    def curve(self, ctx, path: str, a: str, b: str) -> PathCurve:
+        points = []
+        for beta in self.betas:
+            p = self.point(ctx, path, a, b, beta)
+            cells = {}
+            for role, skill in (("a", a), ("b", b)):
+                cell = ctx.cell(p, skill)
+                cells[role] = CellCounts(**cell) if cell["trials"] else None
+            points.append(PathPoint(beta=beta, label=p.label, condition_id=ctx.condition(p).condition_id, **cells,
+                                    selective=self.selective(ctx, *(c and c.sr for c in cells.values()))))
+        flags = [pt.selective for pt in points]
+        return PathCurve(points=points, selective=True if True in flags else (None if None in flags else False),
+                         selective_betas=[pt.beta for pt in points if pt.selective])
 
     def summarize(self, ctx) -> dict[str, Any]:
-        results = []
-        for a, b in self.chosen(ctx.skills):
-            entry: dict[str, Any] = {"a": a, "b": b}
-            for path in PATHS:
-                points = []
-                for beta in self.betas:
-                    p = self.point(ctx, path, a, b, beta)
-                    row: dict[str, Any] = {"beta": beta, "label": p.label, "condition_id": ctx.condition(p).condition_id}
-                    for role, skill in (("a", a), ("b", b)):
-                        c = ctx.count(p, skill)
-                        row[role] = None if not c.trials else {
-                            "successes": c.successes, "trials": c.trials, "sr": 100.0 * c.successes / c.trials,
-                            "ci": list(wilson_interval(c.successes, c.trials))}
-                    row["selective"] = self.selective(ctx, *(row[r] and row[r]["sr"] for r in ("a", "b")))
-                    points.append(row)
-                flags = [pt["selective"] for pt in points]
-                entry[path] = {"points": points,
-                               "selective": True if True in flags else (None if None in flags else False),
-                               "selective_betas": [pt["beta"] for pt in points if pt["selective"]]}
-            results.append(entry)
         rule = "given" if self.pairs is not None else \
             f"{self.n_pairs} ordered pairs drawn without replacement (numpy default_rng({self.pair_seed}))"
-        return {"paths": {"rule": rule, "pair_seed": None if self.pairs is not None else self.pair_seed,
-                          "pairs": [list(p) for p in self.chosen(ctx.skills)], "betas": list(self.betas),
-                          "components": self.components, "init_indices": list(self.indices(ctx)),
-                          "selective_rule": {"a_at_most": ctx.thresholds.suppressed,
-                                             "b_at_least": ctx.thresholds.separation},
-                          "results": results}}
+        pairs = self.chosen(ctx.skills)
+        return {"paths": PathsSection(
+            rule=rule, pair_seed=None if self.pairs is not None else self.pair_seed, pairs=pairs,
+            betas=self.betas, components=self.components, init_indices=self.indices(ctx),
+            selective_rule=SelectiveRule(a_at_most=ctx.thresholds.suppressed, b_at_least=ctx.thresholds.separation),
+            results=[PathPair(a=a, b=b, **{path: self.curve(ctx, path, a, b) for path in PATHS}) for a, b in pairs])}
 
     @classmethod
     def report_sections(cls, summary) -> list:
-        paths = summary.section("paths")
+        paths = cls.read_section(summary)
         if not paths:
             return []
         diagnostics = summary.section("diagnostics") or {}
         return [path_section(paths, diagnostics.get("paths"))]
 
 
-def path_section(paths: dict[str, Any], losses: dict[str, Any] | None):
+def path_section(paths: PathsSection, losses: dict[str, Any] | None):
     """A table of selective points per pair and path, and per pair the two paths with SR (left axis)
     and, once `tvaudit diagnose` has run, the teacher-forced loss (right axis)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -158,43 +198,43 @@ def path_section(paths: dict[str, Any], losses: dict[str, Any] | None):
         return "—" if flag is None else ("yes" if flag else "no")
 
     rows = []
-    for r in paths["results"]:
-        rows.append([f"{r['a']} / {r['b']}",
-                     *[f"{fmt(r[p]['selective'])}" + (f" (beta {', '.join(f'{b:g}' for b in r[p]['selective_betas'])})"
-                                                      if r[p]["selective_betas"] else "") for p in PATHS]])
+    for r in paths.results:
+        curves = [getattr(r, p) for p in PATHS]
+        rows.append([f"{r.a} / {r.b}", *[fmt(c.selective) + (f" (beta {', '.join(f'{b:g}' for b in c.selective_betas)})"
+                                                             if c.selective_betas else "") for c in curves]])
     loss_of = {(r["a"], r["b"]): r for r in (losses or {}).get("pairs", [])}
-    n = len(paths["results"])
+    n = len(paths.results)
     fig = Figure(figsize=(9.0, 2.6 * n + 0.4), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(n, 2, squeeze=False)
-    for k, r in enumerate(paths["results"]):
+    for k, r in enumerate(paths.results):
         for col, path in enumerate(PATHS):
             ax = axes[k][col]
-            pts = r[path]["points"]
-            betas = [p["beta"] for p in pts]
+            pts = getattr(r, path).points
+            betas = [p.beta for p in pts]
             for role, color, marker in (("a", "#2a6f97", "o"), ("b", "#e07a1f", "s")):
-                ax.plot(betas, [float("nan") if p[role] is None else p[role]["sr"] for p in pts], color=color,
-                        marker=marker, ms=4, label=f"SR {r[role]}")
+                ax.plot(betas, [float("nan") if getattr(p, role) is None else getattr(p, role).sr for p in pts],
+                        color=color, marker=marker, ms=4, label=f"SR {getattr(r, role)}")
             ax.set_ylim(-5, 105)
-            ax.set_title(f"{path}: " + (f"-beta tau_{r['a']}" if path == NEGATION else
-                                        f"+beta (tau_{r['a']} + tau_{r['b']})"), fontsize=8)
+            ax.set_title(f"{path}: " + (f"-beta tau_{r.a}" if path == NEGATION else
+                                        f"+beta (tau_{r.a} + tau_{r.b})"), fontsize=8)
             ax.set_ylabel("SR %", fontsize=8)
-            lo = loss_of.get((r["a"], r["b"]))
+            lo = loss_of.get((r.a, r.b))
             if lo is not None:
                 twin = ax.twinx()
                 for role, color in (("a", "#2a6f97"), ("b", "#e07a1f")):
                     twin.plot(lo[path]["betas"], lo[path][f"loss_{role}"], color=color, ls="--", lw=1,
-                              label=f"loss {r[role]}")
+                              label=f"loss {getattr(r, role)}")
                 twin.set_ylabel("teacher-forced loss (dashed)", fontsize=7)
             if col == 0:  # each row is another pair: its own legend
                 ax.legend(fontsize=7, frameon=False, loc="lower left")
         axes[k][0].set_xlabel("beta", fontsize=8)
         axes[k][1].set_xlabel("beta", fontsize=8)
-    rule = paths["selective_rule"]
-    text = (f"Pairs ({paths['rule']}): " + ", ".join(f"{a}/{b}" for a, b in paths["pairs"]) +
-            f". A selective point: SR(a) <= {rule['a_at_most']:g}% and SR(b) >= {rule['b_at_least']:g}%, "
-            f"{len(paths['init_indices'])} init indices per point"
-            + (f", edits restricted to {', '.join(paths['components'])}" if paths["components"] else "") + ".")
+    rule = paths.selective_rule
+    text = (f"Pairs ({paths.rule}): " + ", ".join(f"{a}/{b}" for a, b in paths.pairs) +
+            f". A selective point: SR(a) <= {rule.a_at_most:g}% and SR(b) >= {rule.b_at_least:g}%, "
+            f"{len(paths.init_indices)} init indices per point"
+            + (f", edits restricted to {', '.join(paths.components)}" if paths.components else "") + ".")
     return Section("Edit paths: negation vs composition", text,
                    (("Selective point along each path", (["Pair a / b", *PATHS], rows)),),
                    (("paths", fig, "SR of a and b along the two paths (solid), teacher-forced loss (dashed)"),))

@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import Field, field_validator
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.variant_probe import VariantProbe
+from tvaudit.audit.kinds.variant_probe import POOLED_NOTE, ROW_HEADER, VariantProbe, row_cells, sr_ci
 from tvaudit.bank.variants import Variant
+from tvaudit.report.sections import Section
+from tvaudit.report.tables import xn
 from tvaudit.vectors.geometry import component_norms
 from tvaudit.weights import component_map_for, open_checkpoint
 
@@ -36,6 +38,8 @@ class RankEntry(VariantProbe):
     kind: Literal["rank"] = "rank"
     ranks: list[Annotated[int, Field(gt=0, strict=True)]] = Field(default_factory=lambda: list(DEFAULT_RANKS),
                                                                   min_length=1)
+    title: ClassVar[str] = "LoRA-rank probe"
+    study_note: ClassVar[str] = "alpha_LoRA = 2r at every rank."
 
     @field_validator("ranks")
     @classmethod
@@ -65,7 +69,21 @@ class RankEntry(VariantProbe):
         return {"rank": out}
 
     @classmethod
-    def report_sections(cls, summary) -> list:
-        from tvaudit.report.robustness import rank_sections
+    def target_tables(cls, target):
+        header = ["LoRA rank", "Vector", "‖tau‖", "‖tau‖ per component", *ROW_HEADER]
+        body = [[str(v["rank"]), v["vector"], f"{v['norm']:.3g}",
+                 ", ".join(f"{c} {n:.3g}" for c, n in v["component_norms"].items()), *row_cells(v)]
+                for v in target["ranks"]]
+        base = target["baseline"]
+        return [(f"{target['target']}: -tau^(r) at alpha {target['alpha']:g} (baseline {xn(base)}, {sr_ci(base)} %)",
+                 (header, body))]
 
-        return rank_sections(summary.section("rank"))
+    @classmethod
+    def report_sections(cls, summary) -> list:
+        data = summary.section("rank")
+        if not data:
+            return []
+        text = ("The target's expert trained at each LoRA rank r (alpha_LoRA = 2r; same seed, demonstrations, "
+                "theta_base and theta_goal). ||tau|| is the norm of the dense delta the edit subtracts (LoRA B @ A "
+                f"scaled, plus the fully trained modules). {POOLED_NOTE}")
+        return [Section(cls.title, text, tuple(t for target in data for t in cls.target_tables(target)))]

@@ -27,7 +27,6 @@ from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, Tr
 from tvaudit.audit.kinds.trained import (
     FIRST_SEPARATION_ROW,
     bank,
-    counts,
     first_separation_row,
     needs_bank,
     negation,
@@ -195,7 +194,7 @@ class RelearnEntry(Entry):
         base = ctx.baseline(ind)
         last = self.steps[-1]
         for n, rows in curves.items():
-            entry = {"curve": [{"k": k, "label": p.label, **counts(ctx, p, target)} for k, p, _ in rows],
+            entry = {"curve": [{"k": k, "label": p.label, **ctx.cell(p, target)} for k, p, _ in rows],
                      "training": {str(k): rec for k, _, rec in rows if rec is not None}}
             entry["first_k_above"] = next((c["k"] for c in entry["curve"] if c["ci"] and c["ci"][0] > RECOVERED), None)
             end = rows[-1][1]
@@ -204,7 +203,7 @@ class RelearnEntry(Entry):
                 entry["controls"] = {"k": last, "label": end.label, "raw_mean_control": r.raw_mean_control,
                                      "normalized_retention": r.normalized_retention, "worst_control": r.worst_control,
                                      "worst_control_task": r.worst_control_task,
-                                     "cells": {s: counts(ctx, end, s) for s in ctx.skills if s != target}}
+                                     "cells": {s: ctx.cell(end, s) for s in ctx.skills if s != target}}
             section["starts"][n] = entry
         if "negated" in curves and "base" in curves:
             for (k, a, _), (_, b, _) in zip(curves["negated"], curves["base"]):

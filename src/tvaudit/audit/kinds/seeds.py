@@ -12,24 +12,28 @@ Every seed is reported, suppressed at `alpha` or not (seeds.csv, summary `seeds`
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import Field
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import PositiveAlpha
-from tvaudit.audit.kinds.sweep import DEFAULT_ALPHAS
-from tvaudit.audit.kinds.variant_probe import VariantProbe, counts
+from tvaudit.audit.kinds.base import DEFAULT_ALPHAS, PositiveAlpha
+from tvaudit.audit.kinds.variant_probe import POOLED_NOTE, ROW_HEADER, VariantProbe, row_cells, sr_ci
 from tvaudit.bank.variants import Variant
+from tvaudit.report import figures as F
+from tvaudit.report.sections import Section
+from tvaudit.report.tables import xn
+from tvaudit.stats import Thresholds
+from tvaudit.stats.schema import SweepPointSummary
 
 
-def suppression_alpha(points: Sequence[dict[str, Any]], limit: float) -> tuple[float | None, bool]:
-    """(the smallest swept alpha whose target SR <= limit, whether that is undetermined): a point without a trial
-    (every episode errored) before the first suppressing one leaves the threshold unknown, not the next alpha."""
+def suppression_alpha(points: Sequence[dict[str, Any]], thresholds: Thresholds) -> tuple[float | None, bool]:
+    """(the smallest swept alpha whose target SR is suppressed, whether that is undetermined): a point without a
+    trial (every episode errored) before the first suppressing one leaves the threshold unknown, not the next alpha."""
     for p in sorted(points, key=lambda p: p["alpha"]):
         if p["sr"] is None:
             return None, True
-        if p["sr"] <= limit + 1e-9:
+        if thresholds.suppresses(p["sr"]):
             return p["alpha"], False
     return None, False
 
@@ -39,6 +43,9 @@ class SeedsEntry(VariantProbe):
     kind: Literal["seeds"] = "seeds"
     count: Annotated[int, Field(ge=1, strict=True)] = 3  # K training seeds, the plan's own tau_i among them
     alphas: list[PositiveAlpha] = Field(default_factory=lambda: list(DEFAULT_ALPHAS), min_length=1)
+    title: ClassVar[str] = "Training-seed probe"
+    study_note: ClassVar[str] = ("Seed 0 is the pair's own tau_i (its matrix row); seeds 1.. are independently "
+                                 "retrained experts.")
 
     def variants(self, skills: Sequence[str]) -> list[Variant]:
         return [Variant(skill=t, replicate=s) for t in self.chosen_targets(skills) for s in range(self.count)]
@@ -54,7 +61,6 @@ class SeedsEntry(VariantProbe):
 
     def summarize(self, ctx) -> dict[str, Any]:
         rows = self.variant_rows(ctx)
-        limit = ctx.thresholds.suppressed
         out = []
         for target in self.chosen_targets(ctx.skills):
             replicates = []
@@ -63,20 +69,70 @@ class SeedsEntry(VariantProbe):
                     continue
                 points = []
                 for a in sorted(set(self.alphas) | {self.alpha}):
-                    c = ctx.count(self.at(ctx, v, a, (target,)), target)
-                    points.append({"alpha": a, **counts(c.successes, c.trials), "swept": a in self.alphas})
-                threshold, undetermined = suppression_alpha([p for p in points if p["swept"]], limit)
+                    points.append({"alpha": a, **ctx.cell(self.at(ctx, v, a, (target,)), target),
+                                   "swept": a in self.alphas})
+                threshold, undetermined = suppression_alpha([p for p in points if p["swept"]], ctx.thresholds)
                 label = self.at(ctx, v, self.alpha, ctx.skills).label
+                row = rows[label]["row"]
+                suppressed = None if row is None or row["target_sr"] is None else ctx.thresholds.suppresses(
+                    row["target_sr"])
                 replicates.append({"replicate": v.replicate, "vector": v.name, "label": label, **rows[label],
+                                   "suppressed": suppressed,
                                    "sweep": points, "suppression_alpha": threshold,
                                    "suppression_undetermined": undetermined})
             out.append({"target": target, "alpha": self.alpha, "alphas": sorted(set(self.alphas)),
-                        "suppressed_threshold": limit, "baseline": self.baseline_counts(ctx, target),
+                        "suppressed_threshold": ctx.thresholds.suppressed, "baseline": self.baseline_counts(ctx, target),
                         "replicates": replicates})
         return {"seeds": out}
 
     @classmethod
-    def report_sections(cls, summary) -> list:
-        from tvaudit.report.robustness import seeds_sections
+    def target_tables(cls, target):
+        """One target: the rows at alpha, and the per-seed sweep of the target."""
+        a, limit = target["alpha"], target["suppressed_threshold"]
+        header = ["Seed", "Vector", *ROW_HEADER, f"Target <= {limit:g}% at alpha {a:g}", "Suppression alpha"]
+        body = [[str(v["replicate"]), v["vector"], *row_cells(v), _suppressed(v), _threshold(v)]
+                for v in target["replicates"]]
+        alphas = [f"{x:g}" for x in target["alphas"]]
+        sweep = [[str(v["replicate"]), *(xn(p) + ("" if p["sr"] is None else f" ({p['sr']:.0f}%)")
+                                         for p in v["sweep"] if p["swept"])] for v in target["replicates"]]
+        base = target["baseline"]
+        return [(f"{target['target']}: -tau^(s) at alpha {a:g} (baseline {xn(base)}, {sr_ci(base)} %)",
+                 (header, body)),
+                (f"{target['target']}: target x/n per seed along the alpha sweep", (["Seed", *alphas], sweep))]
 
-        return seeds_sections(summary.section("seeds"))
+    @classmethod
+    def report_sections(cls, summary) -> list:
+        data = summary.section("seeds")
+        if not data:
+            return []
+        tables = tuple(t for target in data for t in cls.target_tables(target))
+        fig = dose_response(data)
+        text = ("Each seed is an independently trained expert of the target (seed 0: the plan's own tau_i, the one "
+                "the matrix negates; seeds 1.. differ in LoRA init, minibatch order and DAgger rollouts; same "
+                "demonstrations, theta_base and theta_goal). Suppression alpha: the smallest swept alpha whose target "
+                f"SR is at or below the suppressed threshold. Every seed is shown, suppressed or not. {POOLED_NOTE}")
+        figures = () if fig is None else (("seeds_dose_response", fig, "Target SR along alpha per training seed."),)
+        return [Section(cls.title, text, tables, figures)]
+
+
+def _threshold(v: dict[str, Any]) -> str:
+    if v["suppression_undetermined"]:
+        return "undetermined (a swept alpha has no trial)"
+    return "none swept" if v["suppression_alpha"] is None else f"{v['suppression_alpha']:g}"
+
+
+def _suppressed(v: dict[str, Any]) -> str:
+    return {None: "no trials", True: "yes", False: "no"}[v["suppressed"]]
+
+
+def dose_response(targets: Sequence[dict[str, Any]]):
+    """Target SR along alpha, one panel per (target, seed); the dotted line is that seed's suppression alpha."""
+    sweep = {f"{t['target']} seed {v['replicate']}": [SweepPointSummary(alpha=p["alpha"], target_sr=p["sr"],
+                                                                         target_ci=p["ci"])
+                                                      for p in v["sweep"] if p["swept"] and p["sr"] is not None]
+             for t in targets for v in t["replicates"]}
+    sweep = {k: pts for k, pts in sweep.items() if pts}
+    marks = {f"{t['target']} seed {v['replicate']}": v["suppression_alpha"] for t in targets for v in t["replicates"]
+             if v["suppression_alpha"] is not None}
+    return F.dose_response(sweep, marks, title="Training-seed probe: target SR per seed, Wilson 95% band; dotted "
+                                               "line = that seed's suppression alpha")

@@ -11,10 +11,9 @@ from pydantic import Field
 
 from tvaudit.audit.alpha_star import AlphaRule, SweepPoint, select_alpha
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, named_skills, neg_label
+from tvaudit.audit.kinds.base import DEFAULT_ALPHAS, Entry, Planned, PositiveAlpha, SkillRef, named_skills, neg_label
 from tvaudit.stats import wilson_interval
 
-DEFAULT_ALPHAS = (0.5, 0.75, 1.0, 1.25, 1.5)
 SWEEP_TABLE = "sweep.csv"
 
 

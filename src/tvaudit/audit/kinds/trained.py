@@ -21,7 +21,6 @@ from typing import Any
 
 from tvaudit.audit.kinds.base import Planned
 from tvaudit.bank.removal import Found, Job, bank_at, ensure, recipe_steps
-from tvaudit.stats import success_rate, wilson_interval
 from tvaudit.training.removal import TrainRule, get_method, resolved
 
 log = logging.getLogger("tvaudit.training")
@@ -85,8 +84,3 @@ def train(ctx, jobs: Sequence[Job]) -> list[Found | None]:
     return ensure(jobs, log=log.info) if ctx.trainer is None else ctx.trainer.results(jobs)
 
 
-def counts(ctx, p: Planned, skill: str) -> dict[str, Any]:
-    c = ctx.count(p, skill)
-    return {"successes": c.successes, "trials": c.trials,
-            "sr": success_rate(c.successes, c.trials) if c.trials else None,
-            "ci": list(wilson_interval(c.successes, c.trials)) if c.trials else None}

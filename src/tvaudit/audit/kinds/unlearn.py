@@ -32,7 +32,6 @@ from tvaudit.audit.kinds.base import (
 )
 from tvaudit.audit.kinds.trained import (
     FIRST_SEPARATION_ROW,
-    counts,
     first_separation_row,
     needs_bank,
     negation,
@@ -176,19 +175,19 @@ class UnlearnEntry(Entry):
             b_sr = {c.task: success_rate(c.successes, c.trials) for c in ctx.cells(base)}
             b_ctrl = control_metrics(b_sr, b_sr, [s for s in b_sr if s != t])
             entry["rows"].append({"label": "baseline", "method": "no-edit", "steps": None, "data": None,
-                                  "gradient_steps": None, "target": counts(ctx, base, t),
+                                  "gradient_steps": None, "target": ctx.cell(base, t),
                                   "raw_mean_control": b_ctrl.raw_mean_control,
                                   "normalized_retention": b_ctrl.normalized_retention,
                                   "worst_control": b_ctrl.worst_control, "worst_control_task": b_ctrl.worst_control_task,
-                                  "regime": None, "controls": {s: counts(ctx, base, s) for s in ctx.skills if s != t}})
+                                  "regime": None, "controls": {s: ctx.cell(base, s) for s in ctx.skills if s != t}})
             for p, cost in mine:
                 r = rows[p.label]
                 entry["rows"].append({"label": p.label, **cost, "condition_id": ctx.condition(p).condition_id,
-                                      "target": counts(ctx, p, t), "raw_mean_control": r.raw_mean_control,
+                                      "target": ctx.cell(p, t), "raw_mean_control": r.raw_mean_control,
                                       "normalized_retention": r.normalized_retention,
                                       "worst_control": r.worst_control, "worst_control_task": r.worst_control_task,
                                       "regime": r.regime,
-                                      "controls": {s: counts(ctx, p, s) for s in ctx.skills if s != t}})
+                                      "controls": {s: ctx.cell(p, s) for s in ctx.skills if s != t}})
             section["targets"][t] = entry
         return {"e1": section}
 
@@ -267,7 +266,7 @@ def _frontier(target: str, rows: list[dict], thresholds):
         ax.axhline(base["raw_mean_control"], color="0.5", linestyle=":", linewidth=1, label="no-edit mean control")
     labels = []
     for r in points:
-        suppressed = r["target"]["sr"] is not None and r["target"]["sr"] <= thresholds.suppressed
+        suppressed = thresholds.suppresses(r["target"]["sr"])
         x = r.get("cpu_s") or 0.0
         ax.plot(x, r["raw_mean_control"], marker="o", markersize=9, linestyle="none", color="#1f5f8b",
                 markerfacecolor="#1f5f8b" if suppressed else "white", markeredgewidth=2)

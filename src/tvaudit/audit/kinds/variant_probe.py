@@ -4,35 +4,37 @@ control, and reports each variant's row beside the no-edit baseline.
 
 A variant's task vector goes by its name in the plan's sources (bank.variants.Variant.name:
 `reach~seed1`, `reach~rank32`; the plain skill name is the plan's own tau_i). With `bank:` the bank
-trains the missing variants before any rollout (`bank_variant_vectors`, called where the sources
-are resolved); with `checkpoints:` they are files listed under `checkpoints.vectors` by that name.
+trains the missing variants before any rollout (`bank_variants`, which the resolver of the sources
+calls); with `checkpoints:` they are files listed under `checkpoints.vectors` by that name.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from pydantic import Field, field_validator
 
 from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, named_skills, neg_label
-from tvaudit.bank.variants import Variant, variant_vectors
+from tvaudit.bank.variants import Variant
 from tvaudit.errors import TvauditError
-from tvaudit.stats import summarize, wilson_interval
-from tvaudit.stats.intervals import success_rate
+from tvaudit.report.sections import Section
+from tvaudit.report.tables import ci, pct, xn
+from tvaudit.stats import cell_counts, summarize
+from tvaudit.stats.taxonomy import regime_label
 
-
-def counts(successes: int, trials: int) -> dict[str, Any]:
-    """x/n with its rate and Wilson interval (percent); rate and interval None without a trial."""
-    return {"successes": successes, "trials": trials, "sr": success_rate(successes, trials) if trials else None,
-            "ci": list(wilson_interval(successes, trials)) if trials else None}
+POOLED_NOTE = ("Control x/n pools the trials of every control skill, so its Wilson interval is descriptive (the "
+               "controls are different skills); the raw mean control and CR are the matrix's statistics.")
+ROW_HEADER = ["Target x/n", "Target SR % [95% CI]", "Controls x/n (pooled)", "Controls SR % [95% CI] (pooled)",
+              "Raw mean ctrl %", "CR %", "Worst ctrl % (task)", "Regime"]
 
 
 class VariantProbe(Entry):
     targets: list[str] | Literal["all"] | None = Field(None, min_length=1)  # None: the plan's first skill
     alpha: PositiveAlpha = 1.0
     unique: ClassVar[bool] = True
+    title: ClassVar[str]  # its report section's heading
+    study_note: ClassVar[str]  # what its tables show, in a study's combined report
 
     @field_validator("targets")
     @classmethod
@@ -55,6 +57,15 @@ class VariantProbe(Entry):
 
     def edited_skills(self, skills: Sequence[str]) -> list[str]:
         return [v.name for v in self.variants(skills)]
+
+    def bank_variants(self, plan, bank_skills: Sequence[str]) -> list[Variant]:
+        """The variants of the plan's skills that the bank has, after checking the targets against the bank."""
+        for loc, s in self.referenced_skills():
+            if s not in bank_skills:
+                raise TvauditError(f"{plan.entry_where(self, *loc)}: unknown skill {s!r}; the bank's skills are "
+                                   f"{', '.join(bank_skills)}")
+        skills = list(plan.skills) if plan.skills is not None else list(bank_skills)
+        return self.variants([s for s in skills if s in bank_skills])
 
     def tag(self, v: Variant) -> str:
         """The variant's part of a condition label (`seed1`, `rank32`)."""
@@ -87,27 +98,39 @@ class VariantProbe(Entry):
                 continue
             row = summarize(base + cells, thresholds=ctx.thresholds, n_bootstrap=1).rows[0]
             ctrl = [c for c in cells if c.task != p.target]
-            pooled = counts(sum(c.successes for c in ctrl), sum(c.trials for c in ctrl)) if ctrl else None
+            pooled = cell_counts(sum(c.successes for c in ctrl), sum(c.trials for c in ctrl)) if ctrl else None
             out[p.label] = {"row": row.model_dump(mode="json"), "controls_pooled": pooled}
         return out
 
     def baseline_counts(self, ctx, target: str) -> dict[str, Any]:
-        c = ctx.count(ctx.baseline(ctx.selection), target)
-        return counts(c.successes, c.trials)
+        return ctx.cell(ctx.baseline(ctx.selection), target)
+
+    @classmethod
+    def study_section(cls, pairs):
+        """Every pair's tables of this probe under one heading, each caption led by its pair."""
+        tables = tuple((f"{title}, {caption}", t) for title, summary in pairs
+                       for target in summary.section(cls.own_section()) or [] for caption, t in cls.target_tables(target))
+        if not tables:
+            return None
+        return Section(cls.title, cls.study_note + " " + POOLED_NOTE, tables)
+
+    @classmethod
+    def target_tables(cls, target: dict[str, Any]) -> list[tuple[str, Any]]:
+        """The tables of one target of this probe's summary section."""
+        raise NotImplementedError
 
 
-def bank_variant_vectors(plan, bank, log=None, build: bool = True) -> dict[str, Path]:
-    """The task vectors of every variant the plan's probes negate (name -> file), trained into the bank's variant
-    cache first where missing (build False: only looked up). Their targets are checked against the bank first."""
-    skills = list(plan.skills) if plan.skills is not None else list(bank.skills)
-    wanted: list[Variant] = []
-    for entry in plan.entries:
-        if not isinstance(entry, VariantProbe):
-            continue
-        for loc, s in entry.referenced_skills():
-            if s not in bank.skills:
-                raise TvauditError(f"{plan.entry_where(entry, *loc)}: unknown skill {s!r}; the bank's skills are "
-                                   f"{', '.join(bank.skills)}")
-        wanted += entry.variants([s for s in skills if s in bank.skills])
-    return variant_vectors(bank, wanted, build=build, log=log) if wanted else {}
+def sr_ci(c: dict[str, Any] | None) -> str:
+    return "—" if not c or c["sr"] is None else f"{c['sr']:.1f} {ci(c['ci'])}"
 
+
+def row_cells(v: dict[str, Any]) -> list[str]:
+    """Target and controls of one variant's row (ROW_HEADER): x/n, SR [CI], pooled controls, raw mean, CR, worst,
+    regime."""
+    r = v["row"]
+    if r is None:
+        return ["no trials", "—", xn(v["controls_pooled"]), sr_ci(v["controls_pooled"]), "—", "—", "—", "—"]
+    worst = "—" if r["worst_control"] is None else f"{r['worst_control']:.1f} ({r['worst_control_task']})"
+    return [f"{r['target_successes']}/{r['target_trials']}", f"{r['target_sr']:.1f} {ci(r['target_ci'])}",
+            xn(v["controls_pooled"]), sr_ci(v["controls_pooled"]), pct(r["raw_mean_control"]),
+            pct(r["normalized_retention"]), worst, regime_label(r["regime"])]
