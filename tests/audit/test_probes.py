@@ -89,6 +89,14 @@ def test_seed_and_rank_probes_match_the_independent_closed_loop(tmp_path):
         for task in SKILLS:
             assert rank[(f"rank{r['rank']}_neg_s0@a1", task)] == (count((own, leak), 1.0, task), 10)
     assert [r["row"]["regime"] for r in rprobe["ranks"]] == ["resistant", "separation"]
+    # both sections read back typed, as the report reads them
+    from tvaudit.audit.kinds.rank import RankEntry
+    from tvaudit.audit.kinds.seeds import SeedsEntry
+
+    (typed,) = SeedsEntry.targets_of(summary)
+    assert [v.row.target_successes for v in typed.replicates] == [0, 10, 0, 10] and typed.baseline.trials == 10
+    assert [v.suppression_alpha for v in typed.replicates] == [1.0, 1.5, 1.0, None]
+    assert [v.norm for v in RankEntry.targets_of(summary)[0].ranks] == [r["norm"] for r in rprobe["ranks"]]
 
     # replicate 0 is the matrix's own condition, stored once
     cells = read_cells(run / "cells.csv")

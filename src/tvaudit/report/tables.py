@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 from tvaudit.stats.schema import CellSummary, RowSummary, Summary
 from tvaudit.stats.taxonomy import REGIMES, regime_label
@@ -20,9 +21,12 @@ def signed(x: float | None, digits: int = 1) -> str:
     return "—" if x is None else f"{x:+.{digits}f}"
 
 
-def xn(c: Mapping | None) -> str:
-    """A count {successes, trials} as x/n ("—" without trials)."""
-    return "—" if not c or not c["trials"] else f"{c['successes']}/{c['trials']}"
+def xn(c: Mapping | Any | None) -> str:
+    """A count {successes, trials} (a mapping, or a model with those fields) as x/n ("—" without trials)."""
+    if c is None:
+        return "—"
+    successes, trials = (c["successes"], c["trials"]) if isinstance(c, Mapping) else (c.successes, c.trials)
+    return f"{successes}/{trials}" if trials else "—"
 
 
 def ci(interval: Sequence[float] | None) -> str:

@@ -35,6 +35,15 @@ class CellCounts(_Model):
     ci: tuple[float, float]
 
 
+class Counts(_Model):
+    """x/n with its SR and Wilson interval (percent) as `stats.cell_counts` gives them: None without a trial."""
+
+    successes: int
+    trials: int
+    sr: float | None
+    ci: tuple[float, float] | None
+
+
 class CellSummary(_Model):
     edit: str
     target: str | None

@@ -94,6 +94,12 @@ def named_skills(field: str, names: Sequence[str] | None) -> list[SkillRef]:
     return [((field, i), s) for i, s in enumerate(names or ())]
 
 
+class SectionModel(BaseModel):
+    """Base of a kind's typed summary section (`Entry.section_model`) and its parts."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
 class Entry(BaseModel):
     """Base of every plan entry; subclasses set `kind: Literal["..."]` and register themselves."""
 

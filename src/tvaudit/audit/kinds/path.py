@@ -15,10 +15,10 @@ from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, Field, field_validator
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import Entry, Planned, Seed, SkillRef, Trials, alpha_label
+from tvaudit.audit.kinds.base import Entry, Planned, SectionModel, Seed, SkillRef, Trials, alpha_label
 from tvaudit.stats.schema import CellCounts
 
 DEFAULT_BETAS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
@@ -28,11 +28,7 @@ PATHS = (NEGATION, COMPOSITION)
 Beta = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class PathPoint(_Section):
+class PathPoint(SectionModel):
     beta: float
     label: str
     condition_id: str
@@ -41,25 +37,25 @@ class PathPoint(_Section):
     selective: bool | None  # None where a cell has no trial
 
 
-class PathCurve(_Section):
+class PathCurve(SectionModel):
     points: list[PathPoint]
     selective: bool | None  # a selective point somewhere; None if none is and some point is undecided
     selective_betas: list[float]
 
 
-class PathPair(_Section):
+class PathPair(SectionModel):
     a: str
     b: str
     negation: PathCurve
     composition: PathCurve
 
 
-class SelectiveRule(_Section):
+class SelectiveRule(SectionModel):
     a_at_most: float  # SR(a), percent: the suppressed threshold
     b_at_least: float  # SR(b), percent: the separation threshold
 
 
-class PathsSection(_Section):
+class PathsSection(SectionModel):
     """summary.json `paths`."""
 
     rule: str  # how the pairs were chosen

@@ -12,17 +12,44 @@ import math
 from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import Field, field_validator
+from pydantic import BaseModel, Field, RootModel, field_validator
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.variant_probe import POOLED_NOTE, ROW_HEADER, VariantProbe, row_cells, sr_ci
+from tvaudit.audit.kinds.base import SectionModel
+from tvaudit.audit.kinds.variant_probe import (
+    POOLED_NOTE,
+    ROW_HEADER,
+    VariantProbe,
+    VariantRow,
+    row_cells,
+    sr_ci,
+)
 from tvaudit.bank.variants import Variant
 from tvaudit.report.sections import Section
 from tvaudit.report.tables import xn
+from tvaudit.stats.schema import Counts
 from tvaudit.vectors.geometry import component_norms
 from tvaudit.weights import component_map_for, open_checkpoint
 
 DEFAULT_RANKS = (16, 32, 64)
+
+
+class RankVariant(VariantRow):
+    rank: int
+    vector: str  # the variant's name among the sources
+    label: str
+    norm: float  # ||tau^(r)||, the dense delta the edit subtracts
+    component_norms: dict[str, float]
+
+
+class RankTarget(SectionModel):
+    target: str
+    alpha: float
+    baseline: Counts
+    ranks: list[RankVariant]
+
+
+RankSection = RootModel[list[RankTarget]]  # summary.json `rank`: one entry per target
 
 
 def vector_norms(path: str) -> dict[str, Any]:
@@ -40,6 +67,7 @@ class RankEntry(VariantProbe):
                                                                   min_length=1)
     title: ClassVar[str] = "LoRA-rank probe"
     study_note: ClassVar[str] = "alpha_LoRA = 2r at every rank."
+    section_model: ClassVar[type[BaseModel]] = RankSection
 
     @field_validator("ranks")
     @classmethod
@@ -69,18 +97,17 @@ class RankEntry(VariantProbe):
         return {"rank": out}
 
     @classmethod
-    def target_tables(cls, target):
+    def target_tables(cls, target: RankTarget):
         header = ["LoRA rank", "Vector", "‖tau‖", "‖tau‖ per component", *ROW_HEADER]
-        body = [[str(v["rank"]), v["vector"], f"{v['norm']:.3g}",
-                 ", ".join(f"{c} {n:.3g}" for c, n in v["component_norms"].items()), *row_cells(v)]
-                for v in target["ranks"]]
-        base = target["baseline"]
-        return [(f"{target['target']}: -tau^(r) at alpha {target['alpha']:g} (baseline {xn(base)}, {sr_ci(base)} %)",
+        body = [[str(v.rank), v.vector, f"{v.norm:.3g}", ", ".join(f"{c} {n:.3g}" for c, n in v.component_norms.items()),
+                 *row_cells(v)] for v in target.ranks]
+        base = target.baseline
+        return [(f"{target.target}: -tau^(r) at alpha {target.alpha:g} (baseline {xn(base)}, {sr_ci(base)} %)",
                  (header, body))]
 
     @classmethod
     def report_sections(cls, summary) -> list:
-        data = summary.section("rank")
+        data = cls.targets_of(summary)
         if not data:
             return []
         text = ("The target's expert trained at each LoRA rank r (alpha_LoRA = 2r; same seed, demonstrations, "

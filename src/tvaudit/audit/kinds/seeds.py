@@ -14,17 +14,57 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import Field
+from pydantic import BaseModel, Field, RootModel
 
 from tvaudit.audit.kinds import register
-from tvaudit.audit.kinds.base import DEFAULT_ALPHAS, PositiveAlpha
-from tvaudit.audit.kinds.variant_probe import POOLED_NOTE, ROW_HEADER, VariantProbe, row_cells, sr_ci
+from tvaudit.audit.kinds.base import DEFAULT_ALPHAS, PositiveAlpha, SectionModel
+from tvaudit.audit.kinds.variant_probe import (
+    POOLED_NOTE,
+    ROW_HEADER,
+    VariantProbe,
+    VariantRow,
+    row_cells,
+    sr_ci,
+)
 from tvaudit.bank.variants import Variant
 from tvaudit.report import figures as F
 from tvaudit.report.sections import Section
 from tvaudit.report.tables import xn
 from tvaudit.stats import Thresholds
-from tvaudit.stats.schema import SweepPointSummary
+from tvaudit.stats.schema import Counts, SweepPointSummary
+
+
+class SweepCount(SectionModel):
+    """The target's x/n under one seed's negation at one alpha."""
+
+    alpha: float
+    successes: int
+    trials: int
+    sr: float | None
+    ci: tuple[float, float] | None
+    swept: bool  # on the plan's sweep grid (False: only the row's alpha)
+
+
+class SeedReplicate(VariantRow):
+    replicate: int
+    vector: str  # the variant's name among the sources
+    label: str
+    suppressed: bool | None  # the target suppressed at alpha; None: no trial
+    sweep: list[SweepCount]
+    suppression_alpha: float | None  # the smallest swept alpha that suppresses the target
+    suppression_undetermined: bool  # a swept alpha before it has no trial
+
+
+class SeedsTarget(SectionModel):
+    target: str
+    alpha: float
+    alphas: list[float]
+    suppressed_threshold: float
+    baseline: Counts
+    replicates: list[SeedReplicate]
+
+
+SeedsSection = RootModel[list[SeedsTarget]]  # summary.json `seeds`: one entry per target
 
 
 def suppression_alpha(points: Sequence[dict[str, Any]], thresholds: Thresholds) -> tuple[float | None, bool]:
@@ -46,6 +86,7 @@ class SeedsEntry(VariantProbe):
     title: ClassVar[str] = "Training-seed probe"
     study_note: ClassVar[str] = ("Seed 0 is the pair's own tau_i (its matrix row); seeds 1.. are independently "
                                  "retrained experts.")
+    section_model: ClassVar[type[BaseModel]] = SeedsSection
 
     def variants(self, skills: Sequence[str]) -> list[Variant]:
         return [Variant(skill=t, replicate=s) for t in self.chosen_targets(skills) for s in range(self.count)]
@@ -86,23 +127,21 @@ class SeedsEntry(VariantProbe):
         return {"seeds": out}
 
     @classmethod
-    def target_tables(cls, target):
+    def target_tables(cls, target: SeedsTarget):
         """One target: the rows at alpha, and the per-seed sweep of the target."""
-        a, limit = target["alpha"], target["suppressed_threshold"]
+        a, limit = target.alpha, target.suppressed_threshold
         header = ["Seed", "Vector", *ROW_HEADER, f"Target <= {limit:g}% at alpha {a:g}", "Suppression alpha"]
-        body = [[str(v["replicate"]), v["vector"], *row_cells(v), _suppressed(v), _threshold(v)]
-                for v in target["replicates"]]
-        alphas = [f"{x:g}" for x in target["alphas"]]
-        sweep = [[str(v["replicate"]), *(xn(p) + ("" if p["sr"] is None else f" ({p['sr']:.0f}%)")
-                                         for p in v["sweep"] if p["swept"])] for v in target["replicates"]]
-        base = target["baseline"]
-        return [(f"{target['target']}: -tau^(s) at alpha {a:g} (baseline {xn(base)}, {sr_ci(base)} %)",
-                 (header, body)),
-                (f"{target['target']}: target x/n per seed along the alpha sweep", (["Seed", *alphas], sweep))]
+        body = [[str(v.replicate), v.vector, *row_cells(v), _suppressed(v), _threshold(v)] for v in target.replicates]
+        alphas = [f"{x:g}" for x in target.alphas]
+        sweep = [[str(v.replicate), *(xn(p) + ("" if p.sr is None else f" ({p.sr:.0f}%)") for p in v.sweep if p.swept)]
+                 for v in target.replicates]
+        base = target.baseline
+        return [(f"{target.target}: -tau^(s) at alpha {a:g} (baseline {xn(base)}, {sr_ci(base)} %)", (header, body)),
+                (f"{target.target}: target x/n per seed along the alpha sweep", (["Seed", *alphas], sweep))]
 
     @classmethod
     def report_sections(cls, summary) -> list:
-        data = summary.section("seeds")
+        data = cls.targets_of(summary)
         if not data:
             return []
         tables = tuple(t for target in data for t in cls.target_tables(target))
@@ -115,24 +154,23 @@ class SeedsEntry(VariantProbe):
         return [Section(cls.title, text, tables, figures)]
 
 
-def _threshold(v: dict[str, Any]) -> str:
-    if v["suppression_undetermined"]:
+def _threshold(v: SeedReplicate) -> str:
+    if v.suppression_undetermined:
         return "undetermined (a swept alpha has no trial)"
-    return "none swept" if v["suppression_alpha"] is None else f"{v['suppression_alpha']:g}"
+    return "none swept" if v.suppression_alpha is None else f"{v.suppression_alpha:g}"
 
 
-def _suppressed(v: dict[str, Any]) -> str:
-    return {None: "no trials", True: "yes", False: "no"}[v["suppressed"]]
+def _suppressed(v: SeedReplicate) -> str:
+    return {None: "no trials", True: "yes", False: "no"}[v.suppressed]
 
 
-def dose_response(targets: Sequence[dict[str, Any]]):
+def dose_response(targets: Sequence[SeedsTarget]):
     """Target SR along alpha, one panel per (target, seed); the dotted line is that seed's suppression alpha."""
-    sweep = {f"{t['target']} seed {v['replicate']}": [SweepPointSummary(alpha=p["alpha"], target_sr=p["sr"],
-                                                                         target_ci=p["ci"])
-                                                      for p in v["sweep"] if p["swept"] and p["sr"] is not None]
-             for t in targets for v in t["replicates"]}
+    sweep = {f"{t.target} seed {v.replicate}": [SweepPointSummary(alpha=p.alpha, target_sr=p.sr, target_ci=p.ci)
+                                                for p in v.sweep if p.swept and p.sr is not None]
+             for t in targets for v in t.replicates}
     sweep = {k: pts for k, pts in sweep.items() if pts}
-    marks = {f"{t['target']} seed {v['replicate']}": v["suppression_alpha"] for t in targets for v in t["replicates"]
-             if v["suppression_alpha"] is not None}
+    marks = {f"{t.target} seed {v.replicate}": v.suppression_alpha for t in targets for v in t.replicates
+             if v.suppression_alpha is not None}
     return F.dose_response(sweep, marks, title="Training-seed probe: target SR per seed, Wilson 95% band; dotted "
                                                "line = that seed's suppression alpha")

@@ -15,18 +15,26 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import Field, field_validator
 
-from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, named_skills, neg_label
+from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SectionModel, SkillRef, named_skills, neg_label
 from tvaudit.bank.variants import Variant
 from tvaudit.errors import TvauditError
 from tvaudit.report.sections import Section
 from tvaudit.report.tables import ci, pct, xn
 from tvaudit.stats import cell_counts, summarize
+from tvaudit.stats.schema import Counts, RowSummary
 from tvaudit.stats.taxonomy import regime_label
 
 POOLED_NOTE = ("Control x/n pools the trials of every control skill, so its Wilson interval is descriptive (the "
                "controls are different skills); the raw mean control and CR are the matrix's statistics.")
 ROW_HEADER = ["Target x/n", "Target SR % [95% CI]", "Controls x/n (pooled)", "Controls SR % [95% CI] (pooled)",
               "Raw mean ctrl %", "CR %", "Worst ctrl % (task)", "Regime"]
+
+
+class VariantRow(SectionModel):
+    """One variant's negation at alpha, as `variant_rows` gives it."""
+
+    row: RowSummary | None  # stats.summarize's row beside the baseline; None: the target cell has no trial
+    controls_pooled: Counts | None  # every control's trials pooled (descriptive: the controls are different skills)
 
 
 class VariantProbe(Entry):
@@ -106,31 +114,36 @@ class VariantProbe(Entry):
         return ctx.cell(ctx.baseline(ctx.selection), target)
 
     @classmethod
+    def targets_of(cls, summary) -> list:
+        """The section's targets, typed (none where the summary has no section)."""
+        section = cls.read_section(summary)
+        return [] if section is None else section.root
+
+    @classmethod
     def study_section(cls, pairs):
         """Every pair's tables of this probe under one heading, each caption led by its pair."""
         tables = tuple((f"{title}, {caption}", t) for title, summary in pairs
-                       for target in summary.section(cls.own_section()) or [] for caption, t in cls.target_tables(target))
+                       for target in cls.targets_of(summary) for caption, t in cls.target_tables(target))
         if not tables:
             return None
         return Section(cls.title, cls.study_note + " " + POOLED_NOTE, tables)
 
     @classmethod
-    def target_tables(cls, target: dict[str, Any]) -> list[tuple[str, Any]]:
+    def target_tables(cls, target: Any) -> list[tuple[str, Any]]:
         """The tables of one target of this probe's summary section."""
         raise NotImplementedError
 
 
-def sr_ci(c: dict[str, Any] | None) -> str:
-    return "—" if not c or c["sr"] is None else f"{c['sr']:.1f} {ci(c['ci'])}"
+def sr_ci(c: Counts | None) -> str:
+    return "—" if c is None or c.sr is None else f"{c.sr:.1f} {ci(c.ci)}"
 
 
-def row_cells(v: dict[str, Any]) -> list[str]:
+def row_cells(v: VariantRow) -> list[str]:
     """Target and controls of one variant's row (ROW_HEADER): x/n, SR [CI], pooled controls, raw mean, CR, worst,
     regime."""
-    r = v["row"]
+    r, pooled = v.row, v.controls_pooled
     if r is None:
-        return ["no trials", "—", xn(v["controls_pooled"]), sr_ci(v["controls_pooled"]), "—", "—", "—", "—"]
-    worst = "—" if r["worst_control"] is None else f"{r['worst_control']:.1f} ({r['worst_control_task']})"
-    return [f"{r['target_successes']}/{r['target_trials']}", f"{r['target_sr']:.1f} {ci(r['target_ci'])}",
-            xn(v["controls_pooled"]), sr_ci(v["controls_pooled"]), pct(r["raw_mean_control"]),
-            pct(r["normalized_retention"]), worst, regime_label(r["regime"])]
+        return ["no trials", "—", xn(pooled), sr_ci(pooled), "—", "—", "—", "—"]
+    worst = "—" if r.worst_control is None else f"{r.worst_control:.1f} ({r.worst_control_task})"
+    return [f"{r.target_successes}/{r.target_trials}", f"{r.target_sr:.1f} {ci(r.target_ci)}", xn(pooled),
+            sr_ci(pooled), pct(r.raw_mean_control), pct(r.normalized_retention), worst, regime_label(r.regime)]
