@@ -299,20 +299,22 @@ def report_run(run_dir: str | Path) -> Path:
     return write_report(run_dir, report_sections(summary))
 
 
-def checked_summary(run_dir: Path) -> Summary:
+def checked_summary(run_dir: Path, ctx: Context | None = None) -> Summary:
     """summary.json, each of its counts tables recomputed from the store now (by the writer's own derivation) and
     compared; the first difference is refused, named. `diagnostics` (computed from checkpoints, not episodes) and
-    `run` (provenance; its plan and episode count are checked) are not recomputed."""
+    `run` (provenance; its plan and episode count are checked) are not recomputed. ctx: the run already read back
+    (`AuditRun.open(run_dir).context`), so a caller that needs it too does not open the store twice."""
     from tvaudit.report import load_summary
 
     resume = f"`tvaudit resume {run_dir}` rewrites the outputs from the store"
     for name in (CELLS, SUMMARY):
         if not (run_dir / name).exists():
             raise TvauditError(f"{run_dir} has a store but no {name} (the run is unfinished); {resume}")
-    try:
-        ctx = AuditRun.open(run_dir).context
-    except TvauditError as e:
-        raise TvauditError(f"{run_dir}: its tables cannot be checked against its store ({e})") from None
+    if ctx is None:
+        try:
+            ctx = AuditRun.open(run_dir).context
+        except TvauditError as e:
+            raise TvauditError(f"{run_dir}: its tables cannot be checked against its store ({e})") from None
     tables = table_cells(ctx)
     for name, cells in tables.items():
         _check_table(run_dir / name, cells, resume)

@@ -97,8 +97,8 @@ class Diagnose:
     def run(self) -> dict[str, Any]:
         if not (self.run_dir / STORE).is_file():
             raise TvauditError(f"{self.run_dir} is not a run directory (no {STORE}); run `tvaudit audit` first")
-        summary = checked_summary(self.run_dir).to_json()  # the summary it rewrites is the store's
         ctx = AuditRun.open(self.run_dir).context
+        summary = checked_summary(self.run_dir, ctx).to_json()  # the summary it rewrites is the store's
         probes = plan_probes(ctx.plan, self.defaults)
         if not probes:
             raise TvauditError(f"the plan of {self.run_dir} has no diagnostic entry")
