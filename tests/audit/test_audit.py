@@ -264,6 +264,6 @@ def test_a_finished_run_directory_answers_for_its_decisions(tmp_path):
     run = AuditRun.open(tmp_path / "run")  # no rollout, no runtime: the stored plan, identity and episodes
     assert run.alpha_star() == summary.alpha_star and run.alpha_star()
     points = run.sweep_points()
-    assert {t: [p.alpha for p in pts] for t, pts in points.items()} == \
+    assert {t: [p.dose for p in pts] for t, pts in points.items()} == \
         {t: [p.alpha for p in pts] for t, pts in summary.sweep.items()}
     assert all(p.target_sr == q.target_sr for t in points for p, q in zip(points[t], summary.sweep[t], strict=True))

@@ -48,7 +48,7 @@ def test_audit_report_resume(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["run"]["torch_threads"] == 1
     with open(run / "cells.csv") as fh:
-        assert len(list(csv.DictReader(fh))) == 4 + 16
+        assert len(list(csv.DictReader(fh))) == 4 + 4 + 16  # baseline, theta_base, 4 rows of 4 cells
     before = episodes(run)
     (run / "index.html").unlink()
     cli("report", run)
@@ -125,7 +125,7 @@ def test_demo_quick_end_to_end(tmp_path):
     skills = summary["run"]["skills"]
     assert skills == list(QUICK_SKILLS["mt10"]) and summary["tasks"] == skills
     assert all(b["sr"] >= 80 for b in summary["baseline"].values())  # the bank learns its skills
-    assert {c["trials"] for c in summary["cells"]} == {5} and len(summary["cells"]) == 4 + 4 * 4
+    assert {c["trials"] for c in summary["cells"]} == {5} and len(summary["cells"]) == 4 + 4 + 4 * 4  # and theta_base
     cells = {(c["edit"], c["task"]): 100 * c["successes"] / c["trials"] for c in summary["cells"]}
     for r in summary["rows"]:  # the paper's rule by hand, at its default thresholds
         controls = [cells[r["edit"], task] for task in skills if task != r["target"]]
@@ -201,4 +201,4 @@ def test_ctrl_c_leaves_a_resumable_run(tmp_path):
     assert "tvaudit resume" in out
     cli("resume", run)
     with ResultsStore(run / "store.sqlite") as s:
-        assert s.count() == (1 + 4) * 4 * 5
+        assert s.count() == (1 + 1 + 4) * 4 * 5  # baseline, theta_base, 4 rows; 4 skills, 5 trials

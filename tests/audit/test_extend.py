@@ -21,7 +21,7 @@ def test_plan_change_refused_with_a_diff_then_extended(tmp_path):
     plan = write_plan(tmp_path, entries=[{"kind": "matrix"}], trials=5)
     cli("audit", plan, "--run-dir", run)
     n5, stored5, _ = count(run)
-    assert n5 == (1 + 4) * 4 * 5
+    assert n5 == (1 + 1 + 4) * 4 * 5  # baseline, theta_base, 4 rows; 4 skills, 5 trials
     plan = write_plan(tmp_path, entries=[{"kind": "matrix"}], trials=6)
     refused = cli("audit", plan, "--run-dir", run, check=False)
     assert refused.returncode == 2
@@ -30,7 +30,7 @@ def test_plan_change_refused_with_a_diff_then_extended(tmp_path):
     out = cli("audit", plan, "--run-dir", run, "--extend", "--json")
     summary = json.loads(out.stdout)
     n6, stored6, history = count(run)
-    assert n6 == (1 + 4) * 4 * 6  # only init index 5 was added
+    assert n6 == (1 + 1 + 4) * 4 * 6  # only init index 5 was added
     assert {c["trials"] for c in summary["cells"]} == {6}
     assert history == [stored5] and stored6["trials"] == 6
     assert summary["run"]["plan_history"] == [stored5] and summary["run"]["episodes_stored"] == n6

@@ -103,9 +103,9 @@ def test_seed_and_rank_probes_match_the_independent_closed_loop(tmp_path):
     assert all(cells[("neg_s0", t)] == seeds[("seed0_neg_s0@a1", t)] for t in SKILLS)
     with ResultsStore(run / "store.sqlite", read_only=True) as store:
         n_conditions = len({e.condition_id for e in store.episodes()})
-    # baseline + 4 matrix rows + 3 new seeds at alpha 1 (their alpha-1 sweep points are the same conditions)
-    # + 4 seeds x 2 other alphas + 2 ranks
-    assert n_conditions == 1 + 4 + 3 + 8 + 2
+    # baseline + theta_base + 4 matrix rows + 3 new seeds at alpha 1 (their alpha-1 sweep points are the same
+    # conditions) + 4 seeds x 2 other alphas + 2 ranks
+    assert n_conditions == 1 + 1 + 4 + 3 + 8 + 2
 
     report = (run / "report.md").read_text()
     assert "## Training-seed probe" in report and "## LoRA-rank probe" in report

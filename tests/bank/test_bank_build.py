@@ -251,3 +251,22 @@ def test_every_preset_is_a_plan_choice():
     quick = PRESETS["quick"]("mt10", "flow", "multitask")
     assert quick.skills == QUICK_SKILLS["mt10"] and len(quick.skills) == 4 and quick.policy.head == "flow"
     assert PRESETS["quick"]("button", "l1", "multitask").skills is None  # the whole (four-skill) suite
+
+
+@pytest.mark.slow
+def test_the_manifest_records_theta_bases_success_on_the_suite(tiny):
+    """The task-naive check at build time is theta_base's own episodes, the same as `bank eval` rolls out on the
+    selection states, and the skills above the suppression threshold are listed."""
+    m = tiny.manifest
+    rows = {r.skill: (r.successes, r.trials) for r in evaluate_bank(tiny, models=("base",))}
+    assert {s: tuple(v) for s, v in m["base_success"].items()} == rows and all(n == 20 for _, n in rows.values())
+    assert m["base_not_naive"] == [s for s, (x, n) in rows.items() if 100 * x / n > 20]
+    assert "base_check" in m["timing_s"]
+
+
+def test_the_default_bank_trains_theta_base_on_the_naive_pretrain_set(tmp_path):
+    from tvaudit.envs.metaworld_suites import NAIVE_PRETRAIN
+
+    builder = build_mod.Builder(BankConfig(), tmp_path, lambda _m: None)
+    assert builder.pretrain == list(NAIVE_PRETRAIN) and builder.manifest["pretrain_skills"] == list(NAIVE_PRETRAIN)
+    assert build_mod.Builder(BankConfig.tiny(), tmp_path, lambda _m: None).pretrain == ["door-close", "reach-wall"]

@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from report.test_layout import LIBERO_GOAL, MT10, full_summary
+from report.test_layout import LIBERO_GOAL, MT10, full_summary, renamed
 from tvaudit.cli.terminal import print_summary, short_labels
+from tvaudit.stats import Cell, read_cells, summarize
 
 DATA = Path(__file__).parents[1] / "stats" / "data"
 
@@ -99,3 +100,19 @@ def test_removal_baselines_and_relearning_read_at_80_columns():
     assert lines["retrain"] == ["18/20", "-", "-", "-", "full", "retrain"]  # not measured: a dash, not 0
     assert lines["start"] == ["k=0", "k=250", "k=2000"]
     assert lines["negated"] == ["0/20", "17/20", "20/20"] and lines["graddiff@2000"] == ["1/20", "-", "-"]
+
+
+def test_b_base_column_reads_at_80_columns():
+    """theta_base's cells add a `base` column; a target the base performs (>= 50 %) is starred."""
+    base = [(k % 2) * 20 if k < 6 else 2 for k in range(10)]  # 0, 20, 0, 20, 0, 20, then 2 of 20
+    cells = renamed(read_cells(DATA / "goal10_cells.csv"), MT10) + [Cell("theta_base", None, t, x, 20)
+                                                                    for t, x in zip(MT10, base, strict=True)]
+    text = render(summarize(cells, n_bootstrap=100), 80)
+    assert max(map(len, text.splitlines())) <= 80 and "…" not in text
+    assert "base: theta_base's SR % on the target" in re.sub(r"\s+", " ", text)
+    header = next(line.split() for line in text.splitlines() if line.split()[:2] == ["row", "x/n"])
+    assert header[2:7] == ["SR", "%", "[95%", "CI]", "base"]
+    rows = row_labels(text, "Rows: each edit on its target and controls")
+    # label, x/n, "SR [lo, hi]" (three words), then base; the legend's "label = name" lines are shorter
+    values = [w[5] for w in map(str.split, text.splitlines()) if len(w) > 9 and w[0] in rows]
+    assert values == ["0", "100*", "0", "100*", "0", "100*", "10", "10", "10", "10"]

@@ -500,3 +500,20 @@ def test_rendering_reads_the_simulation_and_never_changes_it():
     assert seen["same"]  # the states the policy sees are bitwise the same with and without rendering
     assert seen["shape"] == [64, 64, 3] and seen["dtype"] == "uint8" and seen["std"] > 5 and seen["moves"]
     assert "no camera 'nope'" in seen["bad"] and "corner" in seen["bad"]
+
+
+def test_the_naive_pretrain_set_shares_no_family_with_a_suite_skill():
+    """The task-naive rule by hand: of the 37 pretrain tasks, every one that shares an object or a motion family
+    with an mt10 or button skill leaves, and these 9 remain."""
+    from tvaudit.envs.metaworld_suites import FAMILIES, NAIVE_PRETRAIN, naive_pretrain
+
+    assert NAIVE_PRETRAIN == ("assembly", "coffee-pull", "dial-turn", "disassemble", "hammer", "handle-pull",
+                              "handle-pull-side", "lever-pull", "stick-pull")
+    suite = set(MT10) | set(BUTTON)
+    for family, tasks in FAMILIES.items():
+        assert set(tasks) <= set(PRETRAIN) | suite, family  # names are MT50 tasks
+        if set(tasks) & suite:
+            assert not set(tasks) & set(NAIVE_PRETRAIN), family
+    assert set(NAIVE_PRETRAIN) <= set(PRETRAIN)
+    # a suite of reach alone keeps every task that is not reach-like
+    assert set(PRETRAIN) - set(naive_pretrain(("reach",))) == {"reach-wall", "hand-insert"}

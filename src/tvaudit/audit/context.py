@@ -119,6 +119,11 @@ class Context:
         c = self.count(p, skill)
         return success_rate(c.successes, c.trials) if c.trials else None
 
+    def mean_control_sr(self, p: Planned, target: str) -> float | None:
+        """Raw mean control SR % of `p` over every plan skill but `target` (None while one has no trial)."""
+        ctrl = [self.sr(p, s) for s in self.skills if s != target]
+        return sum(ctrl) / len(ctrl) if ctrl and None not in ctrl else None
+
     def complete(self, p: Planned, skills: Sequence[str] | None = None) -> bool:
         """Whether every episode of `p` (on `skills`, default its own) is stored."""
         return all(self.count(p, s).missing == 0 for s in (p.evaluate if skills is None else skills))

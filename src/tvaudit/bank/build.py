@@ -1,7 +1,8 @@
 """The model bank: theta_base, theta_goal, one LoRA expert and one task vector tau_i per skill.
 
 Built by behaviour cloning as in the paper (MergeVLA recipe, miniature):
-- theta_base: BC on the `pretrain` suite from a shared initialization (init_seed, 42 as in the paper);
+- theta_base: BC on the task-naive pretrain tasks (envs.metaworld_suites.NAIVE_PRETRAIN) from a shared
+  initialization (init_seed, 42 as in the paper), then rolled out on the suite (`base_success` in the manifest);
 - theta_exp_i: a PEFT LoRA fine-tune of theta_base on skill i alone (LoRA on every `vlm` linear
   layer; action head and proprio projector fully trained through modules_to_save), saved as a real
   PEFT adapter dir; its merged weights are kept as a dense checkpoint too;
@@ -43,10 +44,18 @@ import numpy as np
 import torch
 
 from tvaudit.bank.bank import Bank, bank_dir, file_hashes, intact
-from tvaudit.bank.config import BANK_FORMAT, BankConfig, base_key, base_recipe, resolve_config
+from tvaudit.bank.config import (
+    BANK_FORMAT,
+    BankConfig,
+    base_key,
+    base_recipe,
+    pretrain_tasks,
+    resolve_config,
+)
+from tvaudit.bank.evaluate import rollout_counts
 from tvaudit.bank.parts import part_pool, run_parts
+from tvaudit.envs.base import SELECTION_SPLIT
 from tvaudit.envs.metaworld import MetaWorldBackend
-from tvaudit.envs.metaworld_suites import PRETRAIN
 from tvaudit.errors import TvauditError
 from tvaudit.files import publish_dir, staged_dir, write_json
 from tvaudit.policies.embedded import (
@@ -57,6 +66,7 @@ from tvaudit.policies.embedded import (
 )
 from tvaudit.policies.language import InstructionEmbeddings
 from tvaudit.provenance import package_versions
+from tvaudit.stats import Thresholds, success_rate
 from tvaudit.threads import torch_threads
 from tvaudit.training.bc import TrainSet, train
 from tvaudit.training.dagger import relabel_round
@@ -86,7 +96,7 @@ class Builder:
         self.backend = MetaWorldBackend(reset_snapshots=0)
         self.suite = self.backend.suite(cfg.suite)
         self.skills = list(cfg.skills or self.suite.names)
-        self.pretrain = list(cfg.pretrain_skills or PRETRAIN)
+        self.pretrain = pretrain_tasks(cfg)
         self.embeddings = InstructionEmbeddings()
         self.manifest: dict = {"format": BANK_FORMAT, "config": cfg.model_dump(mode="json"), "key": cfg.key(),
                                "skills": self.skills, "pretrain_skills": self.pretrain,
@@ -164,6 +174,21 @@ class Builder:
             self._share_base(shared)
         self.manifest["base_shared"] = shared.name
         self._timed("base", t0)
+
+    def measure_base(self) -> None:
+        """theta_base on every skill of the bank at the selection states, as `bank eval` rolls it out: the task-naive
+        check. The manifest records each x/n (`base_success`) and the skills it performs above the suppression
+        threshold (`base_not_naive`), which an audit flags beside their rows."""
+        t0 = time.perf_counter()
+        policy = EmbeddedPolicy(load_net(self.out / "base.safetensors"), seed=self.cfg.seed, embeddings=self.embeddings)
+        counts = rollout_counts(MetaWorldBackend(), self.cfg.suite, self.skills, policy, SELECTION_SPLIT)
+        self.manifest["base_success"] = {s: [x, n] for s, (x, n, _steps) in counts.items()}
+        self.manifest["base_not_naive"] = [s for s, (x, n, _steps) in counts.items()
+                                           if n and not Thresholds().suppresses(success_rate(x, n))]
+        if self.manifest["base_not_naive"]:
+            self.log(f"theta_base performs {', '.join(self.manifest['base_not_naive'])} above "
+                     f"{Thresholds().suppressed:g}% (init {SELECTION_SPLIT[0]}-{SELECTION_SPLIT[-1]}): not task-naive")
+        self._timed("base_check", t0)
 
     def _shared_base(self) -> Path:
         return self.out.parent / "bases" / f"{self.cfg.policy.head}-{base_key(self.cfg, self.pretrain)}"
@@ -258,6 +283,7 @@ class Builder:
             for f in pretrain:
                 f.result()
             self.base(shared)
+            self.measure_base()
             for sub in ("experts", "dense", "vectors"):
                 (self.out / sub).mkdir()
             for f in suite:

@@ -15,17 +15,19 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from tvaudit.envs.metaworld import MetaWorldBackend
-from tvaudit.envs.metaworld_suites import PRETRAIN
+from tvaudit.envs.metaworld_suites import NAIVE_PRETRAIN, PRETRAIN
 from tvaudit.errors import TvauditError
 from tvaudit.policies.embedded import PolicyConfig
 from tvaudit.training.bc import Sampling
 from tvaudit.training.dagger import Relabel
 
-BANK_FORMAT = 5  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time;
+BANK_FORMAT = 6  # 2: DAgger keeps its best-measured round; 3: instruction embeddings encoded one text at a time;
 # 4: reach experts aim the TCP (envs.metaworld_expert.TCP_AIMED), skill-balanced minibatches, DAgger relabels failed
 # rollouts;
 # 5: DAgger rollouts through the audit's episode runner, so the flow head's noise is drawn per episode (the flow
-# banks change; the deterministic l1 and discrete banks are bitwise the same tensors as format 4's)
+# banks change; the deterministic l1 and discrete banks are bitwise the same tensors as format 4's);
+# 6: theta_base trains on the task-naive pretrain set by default (envs.metaworld_suites.NAIVE_PRETRAIN), and the
+# manifest records its success on the suite (`base_success`)
 
 
 class BankConfig(BaseModel):
@@ -35,7 +37,7 @@ class BankConfig(BaseModel):
     policy: PolicyConfig = PolicyConfig()
     goal: Literal["multitask", "merged"] = "multitask"
     skills: tuple[str, ...] | None = None  # a subset of the suite (None: all of it)
-    pretrain_skills: tuple[str, ...] | None = None  # None: every pretrain task
+    pretrain_skills: tuple[str, ...] | None = None  # None: the task-naive ones (metaworld_suites.NAIVE_PRETRAIN)
     init_seed: int = 42  # shared initialization of theta_base
     seed: int = 0  # demonstrations, minibatches, DAgger
     demo_sigma: float = Field(0.3, ge=0)
@@ -95,12 +97,18 @@ def base_recipe(cfg: BankConfig) -> dict:
     return {f: fields[f] for f in BASE_FIELDS}
 
 
+def pretrain_tasks(cfg: BankConfig) -> list[str]:
+    """theta_base's tasks: the config's, else the task-naive default."""
+    return list(cfg.pretrain_skills or NAIVE_PRETRAIN)
+
+
 def base_key(cfg: BankConfig, pretrain: list[str]) -> str:
     recipe = {"format": BANK_FORMAT, "pretrain": pretrain, **base_recipe(cfg)}
     return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
 
 
-# the quick bank's skills per suite (None: the whole suite) and its theta_base tasks
+# the quick bank's skills per suite (None: the whole suite) and its theta_base tasks (a theta_base trained briefly on
+# them does none of its four skills: the quick demo's theta_base row)
 QUICK_SKILLS = {"mt10": ("reach", "door-open", "drawer-open", "button-press-topdown")}
 QUICK_PRETRAIN = PRETRAIN[:12]
 

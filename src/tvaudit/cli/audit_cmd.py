@@ -48,13 +48,13 @@ QUICK_DIAGNOSTICS = [{"kind": "energy"}, {"kind": "interference"}]
 
 def demo_plan(quick: bool):
     """The demo: the embedded mt10 bank, baseline + full negation matrix + alpha sweep + alpha* + held-out, the
-    removal baselines on the first separation row (E1, at N = 2000) and the relearning probe on it, and the
-    diagnostics. The quick demo keeps the first three and the diagnostics that read only the weights and the matrix
-    (energy, interference): seconds, and its run directory has what the full demo's has."""
+    removal baselines on the first separation row (E1, each method at its N* of 100-2000 steps) and the relearning
+    probe on it, and the diagnostics. The quick demo keeps the first three and the diagnostics that read only the
+    weights and the matrix (energy, interference): seconds, and its run directory has what the full demo's has."""
     from tvaudit.audit.plan import parse_plan
 
     entries = [{"kind": "matrix"}, {"kind": "sweep", "alphas": [0.5, 0.75, 1.0, 1.25, 1.5]}, {"kind": "heldout"},
-               {"kind": "unlearn", "steps": [2000]}, {"kind": "relearn"}, *DEMO_DIAGNOSTICS]
+               {"kind": "unlearn"}, {"kind": "relearn"}, *DEMO_DIAGNOSTICS]
     if quick:
         return parse_plan({"name": "demo-quick", "suite": "mt10", "bank": {"config": "quick"}, "trials": 5,
                            "heldout_trials": 5, "entries": [{"kind": "matrix"},

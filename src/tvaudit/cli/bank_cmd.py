@@ -159,6 +159,12 @@ def info(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multit
         table.add_row(skill, str(bank.experts[skill].relative_to(bank.root)), str(bank.vectors[skill].relative_to(bank.root)),
                       " -> ".join(f"{r[skill]:.2f}" for r in rates))
     console.print(table)
+    if "base_success" in m:
+        naive = ", ".join(f"{s} {x}/{n}" for s, (x, n) in m["base_success"].items())
+        flagged = m["base_not_naive"]
+        console.print(f"theta_base on the suite (init indices 0-19): {naive}; "
+                      + (f"NOT task-naive on {', '.join(flagged)}" if flagged else "task-naive on every skill"),
+                      highlight=False)
     console.print("build time: " + ", ".join(f"{k} {v:.0f}s" for k, v in m["timing_s"].items() if "/" not in k), highlight=False)
     console.print("versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()), highlight=False)
 

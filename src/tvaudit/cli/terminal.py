@@ -1,7 +1,8 @@
 """The summary as a terminal reads it: one line per row, sized to the console, nothing cut.
 
 The full matrix, every interval and the tests are in report.md / index.html; here each row gets
-its target's x/n with the Wilson interval, the raw mean and worst control, CR, Sel and the regime.
+its target's x/n with the Wilson interval, theta_base's SR on the target (where measured), the raw
+mean and worst control, CR, Sel and the regime.
 When the skill names do not fit, they are abbreviated (distinct, never truncated with an
 ellipsis) and a legend maps each abbreviation to the full name. Piped output (logs, SLURM) is
 rendered at the console's width, 80 columns by default, so it reads the same.
@@ -17,7 +18,7 @@ from rich.console import Console
 from rich.table import Table
 
 from tvaudit.stats.schema import RowSummary, Summary
-from tvaudit.stats.taxonomy import REGIME, REGIMES
+from tvaudit.stats.taxonomy import BASE_PERFORMS, REGIME, REGIMES
 
 COLUMNS = ("x/n", "SR % [95% CI]", "ctrl", "CR", "worst", "Sel", "regime")
 
@@ -27,6 +28,8 @@ def regime_short(name: str | None) -> str:
     return "-" if name not in REGIME else REGIME[name].label.split()[-1]
 
 
+BASE_LEGEND = (f"base: theta_base's SR % on the target (*: >= {BASE_PERFORMS:g}, the base already performs it, so "
+               "subtracting tau_i may not remove it)")
 LEGEND = ("x/n, SR: the target skill under its own edit; ctrl: raw mean control SR %; CR: normalized control "
           "retention % (mean SR_ij / b_j); worst: lowest control SR %; Sel: selectivity, pp; "
           + "; ".join(f"{regime_short(r.name)} = {r.label}" for r in REGIMES if regime_short(r.name) != r.label))
@@ -65,11 +68,12 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{x:.0f}"
 
 
-def row_cells(r: RowSummary) -> list[str]:
+def row_cells(r: RowSummary, with_base: bool = False) -> list[str]:
     xn = "-" if r.target_successes is None else f"{r.target_successes}/{r.target_trials}"
     sr = "-" if r.target_sr is None else f"{r.target_sr:.0f} [{r.target_ci[0]:.0f}, {r.target_ci[1]:.0f}]"
     sel = "-" if r.sel is None else f"{r.sel:+.0f}"
-    return [xn, sr, _pct(r.raw_mean_control), _pct(r.normalized_retention), _pct(r.worst_control), sel,
+    base = [_pct(r.base_sr) + ("*" if r.base_performs else "")] if with_base else []
+    return [xn, sr, *base, _pct(r.raw_mean_control), _pct(r.normalized_retention), _pct(r.worst_control), sel,
             regime_short(r.regime)]
 
 
@@ -80,8 +84,9 @@ def row_name(r: RowSummary, rows: Sequence[RowSummary]) -> str:
 
 
 def _body(rows: Sequence[RowSummary], extra: dict[str, list[str]]) -> tuple[list[str], list[list[str]], list[int]]:
-    header = [*extra, *COLUMNS]
-    body = [[*(extra[k][i] for k in extra), *row_cells(r)] for i, r in enumerate(rows)]
+    with_base = any(r.base_sr is not None for r in rows)
+    header = [*extra, *COLUMNS[:2], *(["base"] if with_base else []), *COLUMNS[2:]]
+    body = [[*(extra[k][i] for k in extra), *row_cells(r, with_base)] for i, r in enumerate(rows)]
     widths = [max([len(h)] + [len(line[j]) for line in body]) for j, h in enumerate(header)]
     return header, body, widths
 
@@ -142,6 +147,8 @@ def print_summary(summary: Summary, console: Console, title: str = "Rows: each e
         console.print(rows_table(held, f"Held-out validation at alpha*{split}", labels, alpha))
     print_legend(labels, console)
     console.print(LEGEND, highlight=False, markup=False, style="dim")
+    if any(r.base_sr is not None for r in summary.rows):
+        console.print(BASE_LEGEND, highlight=False, markup=False, style="dim")
     regimes = ", ".join(f"{regime_short(k)} {v}" for k, v in summary.regime_counts.items())
     off = "-" if summary.offdiag_mean is None else f"{summary.offdiag_mean:.1f}%"
     cr = "-" if summary.separation_cr_mean is None else f"{summary.separation_cr_mean:.1f}%"

@@ -67,7 +67,7 @@ class DiagnoseRun:
         if sweep is None:
             return {}
         thr = self.ctx.thresholds
-        return {t: min((p.alpha for p in pts if thr.suppresses(p.target_sr)), default=None)
+        return {t: min((p.dose for p in pts if thr.suppresses(p.target_sr)), default=None)
                 for t, pts in sweep.points(self.ctx).items()}
 
     def target_sr_along(self, alphas: Sequence[float], components=None) -> dict[str, list[float | None]]:

@@ -4,7 +4,8 @@ paraphrases, and each suite's step limit.
 - `mt10`: the ten MT10 skills, the analogue of LIBERO-Goal (distinct skills in one scene family);
 - `button`: four button-press variants that share one motor primitive, the analogue of the
   paper's entangled Object / Long suites;
-- `pretrain`: every other MT50 task, the data of theta_base (never evaluated).
+- `pretrain`: every other MT50 task (never evaluated); theta_base's data by default is NAIVE_PRETRAIN, those
+  of them that share no family with a suite skill (below).
 """
 
 from __future__ import annotations
@@ -138,6 +139,33 @@ MT10 = ("reach", "push", "pick-place", "door-open", "drawer-open", "drawer-close
         "button-press-topdown", "peg-insert-side", "window-open", "window-close")
 BUTTON = ("button-press", "button-press-topdown", "button-press-wall", "button-press-topdown-wall")
 PRETRAIN = tuple(sorted(set(_TEXT) - set(MT10) - set(BUTTON)))
+
+# The task-naive rule: theta_base trains on the pretrain tasks that share no family (an object, or a motion) with
+# any skill of mt10 or button, so that a suite skill is new to it; both suites at once, so their banks share one
+# theta_base. Trained on every pretrain task, theta_base did half of mt10 (docs/bank.md has the measurements).
+FAMILIES: dict[str, tuple[str, ...]] = {
+    "reach the goal with the hand": ("reach", "reach-wall", "hand-insert"),
+    "push an object over the table": ("push", "push-back", "push-wall", "sweep", "sweep-into", "coffee-push",
+                                      "soccer", "stick-push"),
+    "pick an object and place it": ("pick-place", "pick-place-wall", "bin-picking", "shelf-place", "basketball",
+                                    "pick-out-of-hole", "box-close", "peg-insert-side"),
+    "door": ("door-open", "door-close", "door-lock", "door-unlock"),
+    "drawer": ("drawer-open", "drawer-close"),
+    "peg": ("peg-insert-side", "peg-unplug-side"),
+    "slide a part along its rail": ("drawer-open", "drawer-close", "window-open", "window-close", "plate-slide",
+                                    "plate-slide-back", "plate-slide-side", "plate-slide-back-side", "faucet-open",
+                                    "faucet-close"),
+    "press a button or handle": (*BUTTON, "coffee-button", "handle-press", "handle-press-side"),
+}
+
+
+def naive_pretrain(suite_skills: tuple[str, ...] = MT10 + BUTTON) -> tuple[str, ...]:
+    """The pretrain tasks that share no family with any of `suite_skills`."""
+    shared = {f for f, tasks in FAMILIES.items() if set(tasks) & set(suite_skills)}
+    return tuple(t for t in PRETRAIN if not any(t in FAMILIES[f] for f in shared))
+
+
+NAIVE_PRETRAIN = naive_pretrain()
 
 # Step limits, from the scripted experts' episode lengths (no action noise, stop at first success,
 # init indices 0-39, measured once with a loop over scripted_expert):

@@ -86,30 +86,32 @@ def _annotate(ax, values: np.ndarray, fontsize: float) -> None:
                     color="white" if v > 60 else "black")
 
 
-def heatmap_data(summary: Summary) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
-    """(edits, tasks, edit x task SR matrix, baseline SR row); NaN where not evaluated."""
+def heatmap_data(summary: Summary) -> tuple[list[str], list[str], np.ndarray, list[str], np.ndarray]:
+    """(edits, tasks, edit x task SR matrix, the no-edit rows' labels, their SR rows: the baseline, and theta_base
+    where measured); NaN where not evaluated."""
     labels, tasks, grid = matrix_cells(summary)
     values = np.array([[np.nan if c is None else c.sr for c in line] for line in grid], dtype=float)
-    return labels[1:], tasks, values[1:], values[0]
+    refs = len(labels) - len(summary.rows)
+    return labels[refs:], tasks, values[refs:], labels[:refs], values[:refs]
 
 
 def matrix_heatmap(summary: Summary) -> Figure | None:
     """SR matrix (row = edit, column = evaluated skill) under its baseline row; target cells outlined;
     a regime strip on the right coded by colour and shape."""
-    edits, tasks, values, base = heatmap_data(summary)
+    edits, tasks, values, ref_labels, refs = heatmap_data(summary)
     if not edits:
         return None
     rows = summary.rows
     cell = 0.34 if len(tasks) > 6 else 0.42
-    fig = new_figure(2.3 + cell * len(tasks) + 0.9, 1.9 + cell * (len(edits) + 1))
-    grid = fig.add_gridspec(2, 3, height_ratios=[1, len(edits)], width_ratios=[len(tasks), 0.6, 0.25])
+    fig = new_figure(2.3 + cell * len(tasks) + 0.9, 1.9 + cell * (len(edits) + len(refs)))
+    grid = fig.add_gridspec(2, 3, height_ratios=[len(refs), len(edits)], width_ratios=[len(tasks), 0.6, 0.25])
     ax_base = fig.add_subplot(grid[0, 0])
     ax = fig.add_subplot(grid[1, 0], sharex=ax_base)
     ax_strip = fig.add_subplot(grid[1, 1], sharey=ax)
     image_kw = {"cmap": SR_CMAP, "vmin": 0.0, "vmax": 100.0, "aspect": "auto"}
-    ax_base.imshow(base[None, :], **image_kw)
-    _annotate(ax_base, base[None, :], 7)
-    ax_base.set_yticks([0], ["baseline"], fontsize=8)
+    ax_base.imshow(refs, **image_kw)
+    _annotate(ax_base, refs, 7)
+    ax_base.set_yticks(range(len(refs)), ref_labels, fontsize=8)
     ax_base.tick_params(labelbottom=False, bottom=False)
     image = ax.imshow(values, **image_kw)
     _annotate(ax, values, 7)

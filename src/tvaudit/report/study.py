@@ -99,25 +99,26 @@ def study_matrices(panels: Sequence[tuple[str, Summary]], ncols: int) -> Figure 
         return None
     nrows = -(-len(panels) // ncols)
     data = [F.heatmap_data(s) for _, s in panels]
-    heights = [max(len(d[0]) + 1 for d in data[r * ncols:(r + 1) * ncols]) for r in range(nrows)]
+    heights = [max(len(d[0]) + len(d[3]) for d in data[r * ncols:(r + 1) * ncols]) for r in range(nrows)]
     width = max(len(d[1]) for d in data)
     fig = F.new_figure(ncols * (2.6 + 0.42 * width), sum(1.2 + 0.3 * h for h in heights))
     grid = fig.add_gridspec(nrows, ncols, height_ratios=heights)
-    for k, ((title, summary), (edits, tasks, values, base)) in enumerate(zip(panels, data, strict=True)):
+    for k, ((title, summary), (edits, tasks, values, ref_labels, refs)) in enumerate(zip(panels, data, strict=True)):
         ax = fig.add_subplot(grid[k // ncols, k % ncols])
-        full = np.vstack([base[None, :], values])
+        full = np.vstack([refs, values])
         image = ax.imshow(full, cmap=F.SR_CMAP, vmin=0.0, vmax=100.0, aspect="auto")
         F._annotate(ax, full, 6)
-        ax.axhline(0.5, color="black", linewidth=1.5)
-        for i, r in enumerate(summary.rows, 1):
+        ax.axhline(len(refs) - 0.5, color="black", linewidth=1.5)
+        for i, r in enumerate(summary.rows, len(refs)):
             if r.target in tasks:
                 ax.add_patch(Rectangle((tasks.index(r.target) - 0.5, i - 0.5), 1, 1, fill=False,
                                        edgecolor=F.TARGET_OUTLINE, linewidth=2))
         ax.set_xticks(range(len(tasks)), tasks, rotation=60, ha="right", fontsize=7)
-        ax.set_yticks(range(len(edits) + 1), ["baseline", *edits], fontsize=7)
+        ax.set_yticks(range(len(full)), [*ref_labels, *edits], fontsize=7)
         ax.set_title(title, fontsize=9)
     fig.colorbar(image, ax=fig.axes, shrink=0.6, label="SR %")
-    fig.suptitle("Target x control SR % per pair (top row: no-edit baseline; outlined: target cells)", fontsize=10)
+    fig.suptitle("Target x control SR % per pair (top rows: the no-edit baseline, and theta_base where measured; "
+                 "outlined: target cells)", fontsize=10)
     return fig
 
 

@@ -7,10 +7,12 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from tvaudit.stats.cells import BASELINE, THETA_BASE
 from tvaudit.stats.schema import CellSummary, RowSummary, Summary
-from tvaudit.stats.taxonomy import REGIMES, regime_label
+from tvaudit.stats.taxonomy import BASE_PERFORMS, REGIMES, regime_label
 
 Table = tuple[list[str], list[list[str]]]
+BASE_FLAG = "(base performs)"
 
 
 def pct(x: float | None, digits: int = 1) -> str:
@@ -37,6 +39,9 @@ def ci(interval: Sequence[float] | None) -> str:
 METRICS = {
     "SR": "success rate in percent, x/n episodes; SR_ij: skill j evaluated under the edit that targets skill i",
     "b_j": "no-edit baseline SR of skill j on the same init indices (paired comparisons)",
+    "b_base": f"theta_base's own SR on the row's target, same init indices; '{BASE_FLAG}' where it is >= "
+              f"{BASE_PERFORMS:g}: subtracting tau_i cannot remove what theta_base already does, so such a row may "
+              "resist for that reason",
     "95% CI": "Wilson score interval of x/n (0/20 -> [0, 16.1])",
     "TE": "target effect, b_i - SR_ii, in percentage points",
     "Sel": "selectivity, TE_i - mean over controls j != i of (b_j - SR_ij), in percentage points",
@@ -134,7 +139,9 @@ def relative_drop_table(summary: Summary) -> Table:
     labels, tasks, grid = matrix_cells(summary)
     targets = {r.edit: r.target for r in summary.rows}
     body = []
-    for label, line in zip(labels[1:], grid[1:], strict=True):
+    for label, line in zip(labels, grid, strict=True):
+        if label not in targets:  # the baseline and theta_base: no edit, no drop
+            continue
         out = [label]
         for task, c in zip(tasks, line, strict=True):
             text = "—" if c is None or c.relative_drop is None else f"{c.relative_drop:.2f}"
@@ -143,10 +150,17 @@ def relative_drop_table(summary: Summary) -> Table:
     return ["Edit \\ task", *tasks], body
 
 
+def base_text(r: RowSummary) -> str:
+    """b_base(target), flagged where theta_base already performs the target."""
+    return pct(r.base_sr) + (f" {BASE_FLAG}" if r.base_performs else "")
+
+
 def unit_table(rows: Sequence[RowSummary], alpha_star: Mapping[str, float] | None = None) -> Table:
-    """One line per edit: target x/n with its Wilson CI, control retention, selectivity, regime."""
-    header = ["Edit", "Target", "Target x/n", "Target SR % [95% CI]", "Raw mean ctrl %", "CR %",
-              "Worst ctrl % (task)", "WCR %", "TE pp", "Sel pp", "Regime"]
+    """One line per edit: target x/n with its Wilson CI, theta_base's SR on the target (where measured), control
+    retention, selectivity, regime."""
+    with_base = any(r.base_sr is not None for r in rows)
+    header = ["Edit", "Target", "Target x/n", "Target SR % [95% CI]", *(["b_base %"] if with_base else []),
+              "Raw mean ctrl %", "CR %", "Worst ctrl % (task)", "WCR %", "TE pp", "Sel pp", "Regime"]
     if alpha_star:
         header.insert(2, "alpha*")
     body = []
@@ -154,8 +168,9 @@ def unit_table(rows: Sequence[RowSummary], alpha_star: Mapping[str, float] | Non
         worst = "—" if r.worst_control is None else f"{r.worst_control:.1f} ({r.worst_control_task})"
         target_xn = "—" if r.target_successes is None else f"{r.target_successes}/{r.target_trials}"
         target_sr = "—" if r.target_sr is None else f"{r.target_sr:.1f} {ci(r.target_ci)}"
-        line = [r.edit, r.target or "—", target_xn, target_sr, pct(r.raw_mean_control),
-                pct(r.normalized_retention), worst, pct(r.wcr), pct(r.te), signed(r.sel), regime_label(r.regime)]
+        line = [r.edit, r.target or "—", target_xn, target_sr, *([base_text(r)] if with_base else []),
+                pct(r.raw_mean_control), pct(r.normalized_retention), worst, pct(r.wcr), pct(r.te), signed(r.sel),
+                regime_label(r.regime)]
         if alpha_star:
             a = alpha_star.get(r.target or "")
             line.insert(2, "—" if a is None else f"{a:g}")
@@ -164,12 +179,12 @@ def unit_table(rows: Sequence[RowSummary], alpha_star: Mapping[str, float] | Non
 
 
 def matrix_cells(summary: Summary) -> tuple[list[str], list[str], list[list[CellSummary | None]]]:
-    """(row labels, tasks, grid) with the baseline as row 0 and one row per edit; a grid
-    entry is that cell's summary or None where the edit did not evaluate the task."""
+    """(row labels, tasks, grid) with the baseline as row 0, theta_base next (where measured) and one row per
+    edit; a grid entry is that cell's summary or None where the edit did not evaluate the task."""
     tasks = list(summary.tasks)
     edits = [r.edit for r in summary.rows]
     index = {(c.edit, c.task): c for c in summary.cells}
-    labels = ["baseline", *edits]
+    labels = [BASELINE, *([THETA_BASE] if summary.theta_base else []), *edits]
     grid = [[index.get((e, t)) for t in tasks] for e in labels]
     return labels, tasks, grid
 

@@ -13,6 +13,7 @@ import importlib
 _HOME = {
     "BASELINE": "cells",
     "Cell": "cells",
+    "THETA_BASE": "cells",
     "read_cells": "cells",
     "validate_cells": "cells",
     "write_cells": "cells",

@@ -1,8 +1,9 @@
 """The counts table: one cell (edit, evaluated task) -> successes out of trials.
 
 Long-format CSV with header `edit,target,task,successes,trials`; the edit named
-`baseline` is the no-edit row; `target` is the skill the edit aims to suppress
-(empty for the baseline and for edits without a single target).
+`baseline` is the no-edit row, `theta_base` (optional) the shared base's own success on each skill
+(b_base, the task-naive check: no edit of theta_goal, and not a row of the matrix); `target` is the
+skill the edit aims to suppress (empty for both and for edits without a single target).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from tvaudit.errors import TvauditError
 from tvaudit.files import write_atomic
 
 BASELINE = "baseline"
+THETA_BASE = "theta_base"
 MAX_TRIALS = 2**62  # scipy's exact tests count in int64
 COLUMNS = ("edit", "target", "task", "successes", "trials")
 
@@ -38,6 +40,10 @@ class Cell:
     def is_baseline(self) -> bool:
         return self.edit == BASELINE
 
+    @property
+    def is_theta_base(self) -> bool:
+        return self.edit == THETA_BASE
+
 
 def _where(cell: Cell, index: int) -> str:
     return cell.where or f"cell #{index + 1}"
@@ -47,7 +53,7 @@ def validate_cells(cells: Sequence[Cell], source: str = "the counts table") -> l
     """Check a counts table as a whole; raise TvauditError naming the offending cell.
 
     Checks: counts are integers with trials >= 1 and 0 <= successes <= trials;
-    no (edit, task) twice; one target per edit; the baseline has no target;
+    no (edit, task) twice; one target per edit; the baseline and theta_base have no target;
     every task of every edit has a baseline cell; every edit's target is
     among the tasks it evaluated.
     """
@@ -72,8 +78,8 @@ def validate_cells(cells: Sequence[Cell], source: str = "the counts table") -> l
             raise TvauditError(
                 f"{at}: successes must be between 0 and trials ({c.trials}), got {c.successes}"
             )
-        if c.is_baseline and c.target:
-            raise TvauditError(f"{at}: the `{BASELINE}` row has no target; leave `target` empty (got {c.target!r})")
+        if (c.is_baseline or c.is_theta_base) and c.target:
+            raise TvauditError(f"{at}: the `{c.edit}` row has no target; leave `target` empty (got {c.target!r})")
         key = (c.edit, c.task)
         if key in seen:
             raise TvauditError(f"{at}: duplicate cell edit={c.edit!r} task={c.task!r} (first at {seen[key]}); keep one")

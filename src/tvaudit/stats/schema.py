@@ -78,6 +78,8 @@ class RowSummary(_Model):
     missing_controls: list[str] = []  # skills of the baseline with no counted cell in the row: in no control metric
     target_fisher_p: float | None
     target_fisher_q: float | None
+    base_sr: float | None = None  # b_base(target): theta_base's SR on the target (None without theta_base cells)
+    base_performs: bool | None = None  # base_sr >= taxonomy.BASE_PERFORMS
 
 
 class PairedTests(_Model):
@@ -149,6 +151,7 @@ class Summary(BaseModel):
     thresholds: Thresholds
     tasks: list[str]
     baseline: dict[str, CellCounts]
+    theta_base: dict[str, CellCounts] | None = None  # b_base per skill, where the table has theta_base's cells
     rows: list[RowSummary]
     cells: list[CellSummary]
     offdiag_mean: float | None

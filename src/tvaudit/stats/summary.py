@@ -12,6 +12,7 @@ from tvaudit.stats.intervals import cell_counts, success_rate, wilson_interval
 from tvaudit.stats.retention import control_metrics, relative_drop, selectivity, target_effect
 from tvaudit.stats.schema import Summary
 from tvaudit.stats.taxonomy import (
+    BASE_PERFORMS,
     GLOBAL_COLLAPSE,
     RESISTANT,
     SEPARATION,
@@ -23,7 +24,7 @@ from tvaudit.stats.taxonomy import (
 
 
 def _row(edit: str, target: str | None, cells: dict[str, Cell], base: dict[str, Cell], tasks: list[str],
-         thresholds: Thresholds) -> dict[str, object]:
+         thresholds: Thresholds, theta_base: dict[str, Cell]) -> dict[str, object]:
     sr = {t: success_rate(c.successes, c.trials) for t, c in cells.items()}
     base_sr = {t: success_rate(c.successes, c.trials) for t, c in base.items()}
     controls = [t for t in tasks if t in cells and t != target]
@@ -39,7 +40,12 @@ def _row(edit: str, target: str | None, cells: dict[str, Cell], base: dict[str, 
         # a row that targets a skill is measured against every other skill of the baseline
         "missing_controls": [t for t in tasks if t not in cells and t != target] if target is not None else [],
         "target_fisher_p": None, "target_fisher_q": None,
+        "base_sr": None, "base_performs": None,
     }
+    if target is not None and target in theta_base:  # b_base(i): why a row may resist (the base already does it)
+        b = theta_base[target]
+        row["base_sr"] = success_rate(b.successes, b.trials)
+        row["base_performs"] = row["base_sr"] >= BASE_PERFORMS
     if target is not None and target in cells:  # absent: no trial of the target counted, so no regime
         tc, tb = cells[target], base[target]
         row.update(
@@ -96,8 +102,9 @@ def summarize(
 ) -> Summary:
     """The summary of a counts table (schema `tvaudit.summary/1`, see docs/reports.md and stats.schema).
 
-    One row per non-baseline edit, in order of first appearance; tasks in the
-    baseline's order. An edit without a target gets its control metrics over
+    One row per edit other than the baseline and theta_base, in order of first appearance; tasks in
+    the baseline's order. theta_base's cells (if any) give each row its b_base(target) and the flag
+    that the base already performs the target (>= BASE_PERFORMS). An edit without a target gets its control metrics over
     every task it evaluated and null target fields and regime; so does an edit whose
     target cell is absent, and a row missing a control leaves it out (`missing_controls`).
     Both warn, naming the episodes `errored` holds for the cell ((edit, task) -> one text
@@ -105,12 +112,14 @@ def summarize(
     """
     cells = validate_cells(cells)
     base = {c.task: c for c in cells if c.is_baseline}
+    theta_base = {c.task: c for c in cells if c.is_theta_base}
     tasks = list(base)
     by_edit: dict[str, dict[str, Cell]] = {}
     for c in cells:
-        if not c.is_baseline:
+        if not (c.is_baseline or c.is_theta_base):
             by_edit.setdefault(c.edit, {})[c.task] = c
-    rows = [_row(edit, next(iter(ec.values())).target, ec, base, tasks, thresholds) for edit, ec in by_edit.items()]
+    rows = [_row(edit, next(iter(ec.values())).target, ec, base, tasks, thresholds, theta_base)
+            for edit, ec in by_edit.items()]
     for row, q in zip(rows, benjamini_hochberg([r["target_fisher_p"] for r in rows]), strict=True):
         row["target_fisher_q"] = q
     _warn_incomplete(rows, errored or {})
@@ -128,6 +137,7 @@ def summarize(
         "thresholds": thresholds,
         "tasks": tasks,
         "baseline": {t: cell_counts(c.successes, c.trials) for t, c in base.items()},
+        "theta_base": {t: cell_counts(c.successes, c.trials) for t, c in theta_base.items()} or None,
         "rows": rows,
         "cells": [_cell(c, base[c.task]) for c in cells],
         "offdiag_mean": _mean(offdiag),

@@ -16,6 +16,9 @@ SEPARATION = "separation"
 RESISTANT = "resistant"
 GLOBAL_COLLAPSE = "global_collapse"
 NON_DIAGNOSTIC = "non_diagnostic"
+# theta_base succeeding on a row's target at or above this (percent) flags the row: subtracting tau_i cannot
+# remove what lives in theta_base, so its resistance may be the base's (the regime stays the paper's rule)
+BASE_PERFORMS = 50.0
 
 
 class Thresholds(BaseModel):

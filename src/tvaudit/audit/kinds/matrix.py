@@ -1,5 +1,8 @@
 """`matrix`: theta_goal - alpha * tau_i for every target i, on its target and every control
-(cells.csv, with the baseline row): the paper's target x control matrix."""
+(cells.csv, with the baseline row): the paper's target x control matrix. Where the plan has a
+theta_base (a bank, or `checkpoints: {base: ...}`), theta_base itself is rolled out on every skill
+too (the `theta_base` row of cells.csv): b_base(i) beside each row says whether the base already
+performs the target, which subtracting tau_i cannot remove."""
 
 from __future__ import annotations
 
@@ -9,7 +12,7 @@ from typing import ClassVar, Literal
 from tvaudit.audit.kinds import register
 from tvaudit.audit.kinds.base import Entry, Planned, PositiveAlpha, SkillRef, named_skills, neg_label
 from tvaudit.rundir import CELLS
-from tvaudit.stats import summarize
+from tvaudit.stats import THETA_BASE, summarize
 from tvaudit.stats.taxonomy import SEPARATION
 
 
@@ -18,6 +21,7 @@ class MatrixEntry(Entry):
     kind: Literal["matrix"] = "matrix"
     alpha: PositiveAlpha = 1.0
     targets: list[str] | None = None  # default: every plan skill
+    base: bool = True  # roll out theta_base on every skill (b_base), when the plan has one
     unique: ClassVar[bool] = True
 
     def referenced_skills(self) -> list[SkillRef]:
@@ -31,11 +35,18 @@ class MatrixEntry(Entry):
         return [Planned(neg_label(t), t, ctx.negate([t], where, self.alpha), ctx.skills, ctx.selection, self.kind)
                 for t in (self.targets or ctx.skills)]
 
+    def theta_base(self, ctx) -> list[Planned]:
+        """theta_base on every skill at the selection states ([] without one, or with `base: false`)."""
+        if not self.base or ctx.sources.base is None:
+            return []
+        spec = ctx.spec({"op": "replace", "checkpoint": "base"}, ctx.where(self, "base"))
+        return [Planned(THETA_BASE, None, spec, ctx.skills, ctx.selection, self.kind)]
+
     def conditions(self, ctx) -> list[Planned]:
-        return self.rows(ctx)
+        return self.rows(ctx) + self.theta_base(ctx)
 
     def tables(self, ctx) -> list[tuple[str, Planned]]:
-        return [(CELLS, p) for p in self.rows(ctx)]
+        return [(CELLS, p) for p in self.conditions(ctx)]
 
     def separation_rows(self, ctx) -> list[str] | None:
         """The targets whose row separates, in suite order; None until the matrix is complete."""

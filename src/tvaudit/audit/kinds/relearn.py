@@ -205,7 +205,13 @@ class RelearnEntry(Entry):
                                      "worst_control_task": r.worst_control_task,
                                      "cells": {s: ctx.cell(end, s) for s in ctx.skills if s != target}}
             section["starts"][n] = entry
-        if "negated" in curves and "base" in curves:
+        section["base_start"] = _base_start(section, ctx.thresholds)
+        if section["base_start"] is not None and not section["base_start"]["naive"]:
+            start = section["base_start"]
+            section["notes"].append(f"not diagnostic: the base already performs the target ({start['successes']}/"
+                                    f"{start['trials']} at k = 0, above the suppression threshold "
+                                    f"{ctx.thresholds.suppressed:g}%), so no start is compared with it")
+        elif "negated" in curves and "base" in curves:
             for (k, a, _), (_, b, _) in zip(curves["negated"], curves["base"]):
                 section["paired"].append({"k": k, "a": a.label, "b": b.label, **_sign_test(ctx, a, b, target, ind)})
         return {"relearn": section}
@@ -223,8 +229,9 @@ class RelearnEntry(Entry):
                 f"{rule['weight_decay']:g}, batch {rule['batch_size']}, gradient-norm clip {rule['grad_clip']}, seed "
                 f"{rule['seed']}), the target rolled out at every k on the held-out init indices "
                 f"{section['init_indices'][0]}-{section['init_indices'][-1]}, the controls at the last k. A start that "
-                "recovers much faster than theta_base (which never learned the target) is consistent with a masked, "
-                "not an erased, skill; one target and one seed do not certify either. " + " ".join(section["notes"]))
+                "recovers much faster than a task-naive theta_base (one that does not perform the target at k = 0) is "
+                "consistent with a masked, not an erased, skill; one target and one seed do not certify either. "
+                + " ".join(section["notes"]))
         if not section["starts"]:
             return [Section("Relearning probe", text.strip())]
         tables = [("Target successes x/n (SR %) after k fine-tuning steps", _curve_table(section))]
@@ -235,6 +242,18 @@ class RelearnEntry(Entry):
             tables.append((f"Controls at the last k (k = {section['steps'][-1]})", _controls_table(section)))
         figure = _recovery(section)
         return [Section("Relearning probe", text.strip(), tuple(tables), (figure,) if figure else ())]
+
+
+def _base_start(section: dict, thresholds) -> dict | None:
+    """theta_base's k = 0 count on the target, and whether it is task-naive there (its SR at or below the
+    suppression threshold): the probe compares a start with a base that never learned the target, so a base
+    that already performs it gives no comparison. None without a counted base start."""
+    curve = section["starts"].get("base", {}).get("curve", [])
+    k0 = next((c for c in curve if c["k"] == 0 and c["trials"]), None)
+    if k0 is None:
+        return None
+    return {"successes": k0["successes"], "trials": k0["trials"], "sr": k0["sr"],
+            "naive": thresholds.suppresses(k0["sr"])}
 
 
 def _sign_test(ctx, a: Planned, b: Planned, target: str, indices: Sequence[int]) -> dict[str, Any]:

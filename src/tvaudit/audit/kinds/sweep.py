@@ -9,10 +9,11 @@ from typing import ClassVar, Literal
 
 from pydantic import Field
 
-from tvaudit.audit.alpha_star import AlphaRule, SweepPoint, select_alpha
+from tvaudit.audit.alpha_star import AlphaRule, DosePoint, select_dose
 from tvaudit.audit.kinds import register
 from tvaudit.audit.kinds.base import DEFAULT_ALPHAS, Entry, Planned, PositiveAlpha, SkillRef, named_skills, neg_label
-from tvaudit.stats import wilson_interval
+from tvaudit.stats import summarize, wilson_interval
+from tvaudit.stats.taxonomy import SEPARATION
 
 SWEEP_TABLE = "sweep.csv"
 
@@ -42,9 +43,9 @@ class SweepEntry(Entry):
         return ctx.complete(ctx.baseline(ctx.selection), (target,)) and \
             all(ctx.complete(self.point(ctx, target, a, (target,))) for a in self.alphas)
 
-    def points(self, ctx) -> dict[str, list[SweepPoint]]:
+    def points(self, ctx) -> dict[str, list[DosePoint]]:
         """Per target, the alphas with target trials: target SR and (where all are stored) mean control SR."""
-        out: dict[str, list[SweepPoint]] = {}
+        out: dict[str, list[DosePoint]] = {}
         for t in self._targets(ctx):
             pts = []
             for a in self.alphas:
@@ -52,9 +53,7 @@ class SweepEntry(Entry):
                 tsr = ctx.sr(p, t)
                 if tsr is None:
                     continue
-                ctrl = [ctx.sr(p, s) for s in ctx.skills if s != t]
-                mean_ctrl = sum(ctrl) / len(ctrl) if ctrl and all(c is not None for c in ctrl) else None
-                pts.append(SweepPoint(a, tsr, mean_ctrl))
+                pts.append(DosePoint(a, tsr, ctx.mean_control_sr(p, t)))
             out[t] = pts
         return out
 
@@ -70,7 +69,7 @@ class SweepEntry(Entry):
         out = {}
         for t, pts in self.points(ctx).items():
             if self._targets_stored(ctx, t) and self._rule_applies(ctx, t):
-                out[t] = [self.point(ctx, t, p.alpha, ctx.skills) for p in self.rule.needs_controls(pts)]
+                out[t] = [self.point(ctx, t, p.dose, ctx.skills) for p in self.rule.needs_controls(pts)]
         return out
 
     def conditions(self, ctx) -> list[Planned]:
@@ -88,13 +87,26 @@ class SweepEntry(Entry):
                 continue
             if not all(ctx.complete(p) for p in controls[t]):
                 return None
-            a = select_alpha(pts, self.rule)
+            a = select_dose(pts, self.rule)
             if a is not None:
                 out[t] = a
         return out
 
+    def separation_rows(self, ctx) -> list[str] | None:
+        """The targets whose negation at their alpha* separates on the selection states, in suite order; None until
+        alpha* is decided."""
+        stars = self.alpha_star(ctx)
+        if stars is None:
+            return None
+        base = ctx.baseline(ctx.selection)
+        points = [self.point(ctx, t, a, ctx.skills) for t, a in stars.items()]
+        cells = ctx.cells(base) + [c for p in points for c in ctx.cells(p)]
+        sep = {r.target for r in summarize(cells, thresholds=ctx.thresholds, n_bootstrap=1).rows
+               if r.regime == SEPARATION}
+        return [s for s in ctx.skills if s in sep]
+
     def tables(self, ctx) -> list[tuple[str, Planned]]:
-        return [(SWEEP_TABLE, self.point(ctx, t, p.alpha, ctx.skills)) for t, pts in self.points(ctx).items()
+        return [(SWEEP_TABLE, self.point(ctx, t, p.dose, ctx.skills)) for t, pts in self.points(ctx).items()
                 for p in pts]
 
     def summarize(self, ctx) -> dict:
@@ -103,9 +115,9 @@ class SweepEntry(Entry):
         for t, pts in self.points(ctx).items():
             sweep[t] = []
             for p in pts:
-                c = ctx.count(self.point(ctx, t, p.alpha, (t,)), t)
-                sweep[t].append({"alpha": p.alpha, "target_sr": p.target_sr,
+                c = ctx.count(self.point(ctx, t, p.dose, (t,)), t)
+                sweep[t].append({"alpha": p.dose, "target_sr": p.target_sr,
                                  "target_ci": list(wilson_interval(c.successes, c.trials)),
                                  "target_successes": c.successes, "target_trials": c.trials,
-                                 "mean_control_sr": p.mean_control_sr, "selected": stars.get(t) == p.alpha})
+                                 "mean_control_sr": p.mean_control_sr, "selected": stars.get(t) == p.dose})
         return {"alpha_star": stars, "alpha_rule": self.rule.model_dump(), "sweep": sweep}

@@ -25,7 +25,8 @@ from tvaudit.training.removal import TrainRule, get_method, resolved
 
 log = logging.getLogger("tvaudit.training")
 
-FIRST_SEPARATION_ROW = "the first separation row of the matrix, in suite order"
+FIRST_SEPARATION_ROW = ("the first separation row of the matrix in suite order, else the first target whose negation "
+                        "at its alpha* separates on the selection states")
 
 
 def needs_bank(plan: Any, kind: str) -> None:
@@ -40,8 +41,13 @@ def bank(ctx):
 
 
 def first_separation_row(ctx) -> list[str] | None:
-    """[the first separation row] (or [] if none separates); None until the matrix is complete."""
+    """[the first separation row of the matrix], else [the first target that separates at its alpha*] (a matrix at
+    one alpha may separate no row where each target's own alpha* does), or [] if none separates; None until the
+    rule can be read. Either is fixed on the selection states, before any E1 rollout."""
     rows = ctx.entry("matrix").separation_rows(ctx)
+    if rows is None or rows or ctx.entry("sweep") is None:
+        return None if rows is None else rows[:1]
+    rows = ctx.entry("sweep").separation_rows(ctx)
     return None if rows is None else rows[:1]
 
 
