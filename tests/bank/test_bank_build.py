@@ -208,6 +208,9 @@ def test_cli_build_info_eval(tiny, cache, monkeypatch):
     assert res.exit_code == 0, res.output
     rows = json.loads((cache / "rows.json").read_text())
     assert len(rows) == 6 and {r["model"] for r in rows} == {"goal", "base", "expert"}
+    above = [r["skill"] for r in rows if r["model"] == "base" and r["successes"] / r["trials"] > 0.2]
+    assert (f"theta_base is NOT task-naive on: {', '.join(above)}" if above else "theta_base is task-naive here") \
+        in " ".join(res.output.split())
     res = runner.invoke(app, ["bank", "eval", "--config", "tiny", "--indices", "5-2"])
     assert res.exit_code != 0 and "need 0 <= a <= b" in str(res.exception)
 
@@ -270,3 +273,17 @@ def test_the_default_bank_trains_theta_base_on_the_naive_pretrain_set(tmp_path):
     builder = build_mod.Builder(BankConfig(), tmp_path, lambda _m: None)
     assert builder.pretrain == list(NAIVE_PRETRAIN) and builder.manifest["pretrain_skills"] == list(NAIVE_PRETRAIN)
     assert build_mod.Builder(BankConfig.tiny(), tmp_path, lambda _m: None).pretrain == ["door-close", "reach-wall"]
+
+
+def test_bank_eval_names_the_skills_theta_base_is_not_naive_on():
+    from tvaudit.bank.evaluate import EvalRow
+    from tvaudit.cli.bank_cmd import naive_line
+
+    def row(model, skill, x):
+        return EvalRow(model, skill, x, 20, None, 0.0, 300)
+
+    # 4/20 = 20 % is still suppressed (inclusive); 5/20 and 19/20 are not; the goal's rows do not count
+    rows = [row("goal", "reach", 20), row("base", "reach", 4), row("base", "push", 5), row("base", "drawer-close", 19)]
+    assert naive_line(rows) == ("theta_base is NOT task-naive on: push, drawer-close (above 20%); an audit shows "
+                                "b_base beside their rows")
+    assert naive_line(rows[:2]) == "theta_base is task-naive here: at or below 20% on every skill"

@@ -120,6 +120,18 @@ def print_eval(rows, skills, title: str, console: Console) -> None:
     console.print(EVAL_LEGEND, highlight=False, markup=False, style="dim")
 
 
+def naive_line(rows) -> str:
+    """Whether theta_base is task-naive on these rows: the skills where its SR is above the suppression threshold."""
+    from tvaudit.stats import Thresholds, success_rate
+
+    above = [r.skill for r in rows if r.model == "base" and r.trials
+             and not Thresholds().suppresses(success_rate(r.successes, r.trials))]
+    limit = f"{Thresholds().suppressed:g}%"
+    return (f"theta_base is NOT task-naive on: {', '.join(above)} (above {limit}); an audit shows b_base beside their "
+            "rows"
+            if above else f"theta_base is task-naive here: at or below {limit} on every skill")
+
+
 def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "multitask", config: ConfigOpt = "default",
              bank_dir: DirOpt = None,
              indices: Annotated[str, typer.Option("--indices", help="Init indices a-b (inclusive); default the selection split.")] = "0-19",
@@ -137,8 +149,9 @@ def evaluate(suite: SuiteOpt = "mt10", head: HeadOpt = "l1", goal: GoalOpt = "mu
         raise TvauditError(f"{json_out} already exists; remove it or choose another --json path")
     bank = _bank(suite, head, goal, config, bank_dir)
     rows = evaluate_bank(bank, range(lo, hi + 1), log=lambda m: Console(stderr=True).print(m, highlight=False, markup=False))
-    print_eval(rows, bank.skills, f"{bank.root.name}: init indices {lo}-{hi}, max {rows[0].max_steps} steps",
-               Console())
+    console = Console()
+    print_eval(rows, bank.skills, f"{bank.root.name}: init indices {lo}-{hi}, max {rows[0].max_steps} steps", console)
+    console.print(naive_line(rows), highlight=False)
     if json_out is not None:
         write_json(json_out, [{**r.__dict__, "rate": r.rate} for r in rows])
 
