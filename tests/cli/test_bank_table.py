@@ -109,4 +109,8 @@ def test_command_prints_the_fitted_table(monkeypatch, capsys):
     bank_cmd.evaluate(suite="button", head="discrete", goal="multitask", config="default", bank_dir=None,
                       indices="0-19", json_out=None)
     out = capsys.readouterr().out
-    assert out == render(rows, BUTTON, 80)
+    table = render(rows, BUTTON, 80)
+    assert out.startswith(table) and max(map(len, out.splitlines())) <= 80
+    # then the naive check: theta_base's rows are 3, 9, 17 and 3 of 20, so the second and third skills are above 20 %
+    assert " ".join(out[len(table):].split()) == (f"theta_base is NOT task-naive on: {BUTTON[1]}, {BUTTON[2]} (above "
+                                                  "20%); an audit shows b_base beside their rows")
