@@ -143,12 +143,11 @@ class UnlearnEntry(Entry):
                  "gradient_steps": n, "wall_s": budget["wall_s"], "cpu_s": budget["cpu_s"],
                  "checkpoint_sha256": budget["sha256"]})
 
-    def dose(self, ctx, trained=None) -> dict[tuple[str, str], list[tuple[Planned, dict[str, Any]]]]:
+    def _dose(self, ctx, trained) -> dict[tuple[str, str], list[tuple[Planned, dict[str, Any]]]]:
         """(target, gradient method) -> every saved budget on the selection states, in budget order (operating-point
         mode, once the method is trained)."""
         if not self.operating_point:
             return {}
-        trained = self._trained(ctx) if trained is None else trained
         return {(t, m): [self._row(ctx, t, m, n, path, found[1], ctx.selection) for n, path in found[0].items()]
                 for (t, m), found in trained.items() if found is not None and get_method(m).objective is not None}
 
@@ -161,12 +160,12 @@ class UnlearnEntry(Entry):
         n = select_dose(points, self.selection_rule(ctx))
         return True, None if n is None else int(n)
 
-    def panel(self, ctx) -> list[tuple[Planned, dict[str, Any]]]:
-        """(condition, its cost and provenance) per E1 row on the held-out states, negation first; a method's rows
-        once it is trained and, in operating-point mode, its N* decided."""
+    def panel(self, ctx) -> tuple[list[tuple[Planned, dict[str, Any]]], dict]:
+        """(condition, its cost and provenance) per E1 row on the held-out states, negation first (a method's rows
+        once it is trained and, in operating-point mode, its N* decided), and the dose rows they were chosen from
+        (`_dose`), from one look at the trained checkpoints."""
         ind = self.indices(ctx)
-        trained = self._trained(ctx)
-        dose = self.dose(ctx, trained)
+        dose = self._dose(ctx, trained := self._trained(ctx))
         out = []
         for t in self.target_list(ctx) or []:
             decided, alpha = negation_alpha(ctx, self.alpha, t)
@@ -183,18 +182,19 @@ class UnlearnEntry(Entry):
                     _decided, n = self.n_star(ctx, dose[(t, m)])
                     budgets = [] if n is None else [n]
                 out += [self._row(ctx, t, m, n, paths[n], manifest, ind) for n in budgets]
-        return out
+        return out, dose
 
     def conditions(self, ctx) -> list[Planned]:
         if not self.target_list(ctx):
             return []
-        dose = [p for rows in self.dose(ctx).values() for p, _ in rows]
-        return [ctx.baseline(self.indices(ctx)), *(p for p, _ in self.panel(ctx)),
+        panel, dose = self.panel(ctx)
+        dose = [p for rows in dose.values() for p, _ in rows]
+        return [ctx.baseline(self.indices(ctx)), *(p for p, _ in panel),
                 *([ctx.baseline(ctx.selection), *dose] if dose else [])]
 
     def tables(self, ctx) -> list[tuple[str, Planned]]:
-        dose = [p for rows in self.dose(ctx).values() for p, _ in rows]
-        return [(E1_TABLE, p) for p, _ in self.panel(ctx)] + [(E1_DOSE_TABLE, p) for p in dose]
+        panel, dose = self.panel(ctx)
+        return [(E1_TABLE, p) for p, _ in panel] + [(E1_DOSE_TABLE, p) for rows in dose.values() for p, _ in rows]
 
     # summary -----------------------------------------------------------------------
     def summarize(self, ctx) -> dict:
@@ -209,8 +209,7 @@ class UnlearnEntry(Entry):
             section["selection_indices"] = list(ctx.selection)
         if targets == []:
             section["note"] = "no row of the matrix separates, so there is no default E1 target"
-        panel = self.panel(ctx)
-        dose = self.dose(ctx)
+        panel, dose = self.panel(ctx)
         for t in targets or []:
             mine = [(p, cost) for p, cost in panel if p.target == t]
             cells = ctx.cells(base) + [c for p, _ in mine for c in ctx.cells(p)]
